@@ -1,0 +1,5 @@
+import sys
+
+from mbexplore.cli import main
+
+sys.exit(main())

@@ -1,0 +1,164 @@
+"""The ``mbexplore`` command line. Nothing else in the package imports this module.
+
+    mbexplore train TASK --agent pets --seed 0 [--steps N] [--out DIR] [key=value ...]
+    mbexplore train --resume RUN_DIR
+    mbexplore tasks
+    mbexplore config TASK [--agent A] [--preset P] [key=value ...]
+
+Every problem with the input is reported as one line on stderr with exit
+status 2, before any run directory is created.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mbexplore.config import AGENTS, ConfigError, ExperimentConfig, load_config, task_presets
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, not argparse's usage block
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _fail(message: str) -> int:
+    print(f"mbexplore: error: {message}", file=sys.stderr)
+    return 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="mbexplore", description="Sample-efficient model-based RL: PETS with ensemble-disagreement exploration.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    train = sub.add_parser("train", help="train an agent on a task", description="Train an agent on a task.")
+    train.add_argument("items", nargs="*", metavar="TASK [key=value ...]",
+                       help="the task, then config overrides such as planner.horizon=20")
+    train.add_argument("--agent", default="pets", help=f"one of: {', '.join(AGENTS)} (default pets)")
+    train.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
+    train.add_argument("--preset", default="thesis", help="task preset (default thesis; see `mbexplore tasks`)")
+    train.add_argument("--config", dest="config_file", metavar="FILE", help="a YAML file of settings, applied before key=value overrides")
+    train.add_argument("--steps", type=int, help="environment steps, same as train.num_steps=N")
+    train.add_argument("--out", metavar="DIR", help="run directory (default runs/<task>/<agent>/seed_<n>)")
+    train.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="where models run (default auto)")
+    train.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
+                       help="continue an interrupted run from its last checkpoint")
+    train.add_argument("--overwrite", action="store_true", help="replace an existing run in the run directory")
+    train.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+
+    sub.add_parser("tasks", help="list the tasks and their presets")
+
+    show = sub.add_parser("config", help="print the resolved configuration of a run without starting it")
+    show.add_argument("items", nargs="*", metavar="TASK [key=value ...]")
+    show.add_argument("--agent", default="pets")
+    show.add_argument("--preset", default="thesis")
+    show.add_argument("--config", dest="config_file", metavar="FILE")
+    return parser
+
+
+def _split_items(items: list[str]) -> tuple[str | None, list[str]]:
+    if items and "=" not in items[0]:
+        return items[0], items[1:]
+    return None, items
+
+
+def _config_from_args(args, task: str, overrides: list[str]) -> ExperimentConfig:
+    from mbexplore.tasks import TASKS
+
+    extra = list(overrides)
+    if getattr(args, "seed", None) is not None:
+        extra.insert(0, f"seed={args.seed}")
+    if getattr(args, "steps", None) is not None:
+        extra.insert(0, f"train.num_steps={args.steps}")
+    if getattr(args, "device", None) is not None:
+        extra.insert(0, f"device={args.device}")
+    return load_config(task, args.agent, preset=args.preset, config_file=args.config_file,
+                       overrides=extra, known_tasks=list(TASKS))
+
+
+def cmd_train(args) -> int:
+    from mbexplore.runner.api import RunDirectoryError, default_run_dir, resume_run, start_run
+    from mbexplore.runner.run_dir import RunDirectory
+
+    task, overrides = _split_items(args.items)
+    try:
+        if args.resume is not False:
+            if overrides:
+                return _fail("overrides cannot be combined with --resume: a resumed run keeps its config.yaml")
+            if isinstance(args.resume, str):
+                path = Path(args.resume)
+            elif task is not None:
+                path = Path(args.out) if args.out else default_run_dir(_config_from_args(args, task, []))
+            else:
+                return _fail("--resume needs a run directory: mbexplore train --resume RUN_DIR")
+            directory = RunDirectory(path)
+            if directory.is_finished() and (args.steps is None):
+                print(f"{path}: run already finished ({directory.status().get('env_step')} steps); nothing to do")
+                return 0
+            run = resume_run(path, num_steps=args.steps)
+            if not args.quiet:
+                print(f"resuming {path} at env step {run.env_step}")
+        else:
+            if task is None:
+                return _fail("missing TASK: mbexplore train TASK [--agent A] [key=value ...] (see mbexplore tasks)")
+            config = _config_from_args(args, task, overrides)
+            path = Path(args.out) if args.out else default_run_dir(config)
+            run = start_run(config, path, overwrite=args.overwrite)
+    except (ConfigError, RunDirectoryError, RuntimeError) as err:
+        return _fail(str(err))
+    try:
+        summary = run.run(progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; continue with: mbexplore train --resume {run.run_dir.path}", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        first = f" (first at step {summary.first_best_step})" if summary.first_best_step is not None else ""
+        print(
+            f"finished {summary.run_dir}: {summary.env_steps} environment steps "
+            f"({run.config.train.random_steps} of them the random trial), {summary.episodes} episodes, "
+            f"best return {summary.best_return:.1f}{first}, last {summary.last_return:.1f}, "
+            f"wall time {summary.wall_time_s:.0f} s"
+        )
+    return 0
+
+
+def cmd_tasks(args) -> int:
+    from mbexplore.tasks import TASKS
+
+    for name, factory in TASKS.items():
+        presets = task_presets(name)
+        cfg = load_config(name, "pets", preset=presets[0])
+        task = factory(cfg.train.trial_length)
+        print(f"{name}: {task.description}")
+        print(f"    presets: {', '.join(presets)}")
+        print(f"    thesis preset: {cfg.train.num_steps} steps, trials of {cfg.train.trial_length}, "
+              f"horizon {cfg.planner.horizon}, CEM {cfg.planner.population_size} x {cfg.planner.num_iterations} iterations")
+        if task.reward_variants:
+            print(f"    reward variants: {', '.join(task.reward_variants)}")
+    print(f"agents: {', '.join(AGENTS)}")
+    return 0
+
+
+def cmd_config(args) -> int:
+    from mbexplore.tasks import TASKS
+
+    task, overrides = _split_items(args.items)
+    if task is None:
+        return _fail("missing TASK")
+    try:
+        config = load_config(task, args.agent, preset=args.preset, config_file=args.config_file,
+                             overrides=overrides, known_tasks=list(TASKS))
+    except ConfigError as err:
+        return _fail(str(err))
+    print(config.to_yaml(), end="")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,287 @@
+"""The typed configuration of a run, and how presets and overrides become one.
+
+A run's configuration is assembled in layers, later layers winning:
+
+1. the schema defaults below (the thesis's shared settings),
+2. the task preset ``presets/tasks/<task>/<preset>.yaml`` (the thesis's per-task
+   hyperparameters, SPEC table), including its optional ``per_agent:`` section,
+3. the agent preset ``presets/agents/<agent>.yaml``,
+4. a user YAML file (``--config FILE``),
+5. ``key=value`` overrides from the command line.
+
+OmegaConf parses and merges the layers (YAML files and dotted ``key=value``
+lists); pydantic validates the merged result where it enters: an unknown key,
+a wrong type or an out-of-range value raises :class:`ConfigError` with one line
+naming the key and what is allowed, before anything is built or written. The
+rest of the code trusts a validated :class:`ExperimentConfig`.
+"""
+
+from __future__ import annotations
+
+import re
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+AGENTS = ("pets", "explore-random", "explore-policy", "random")
+"""Agents a run can use: PETS, the thesis's exploration agent with a random or
+policy pi_u (Alg. 3.1), and a uniform-random baseline."""
+
+EXPLORATION_AGENTS = ("explore-random", "explore-policy")
+
+
+class ConfigError(ValueError):
+    """A configuration problem, stated in one line for the user."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class DynamicsConfig(_Section):
+    """The probabilistic ensemble (SPEC: 5 members, 4 hidden layers of 200, SiLU)."""
+
+    ensemble_size: int = Field(5, ge=1, le=64)
+    num_elites: int = Field(5, ge=1)
+    hidden_size: int = Field(200, ge=1)
+    num_hidden_layers: int = Field(4, ge=1)
+    activation: Literal["silu", "relu", "tanh", "elu"] = "silu"
+    propagation: Literal["random_model", "fixed_model", "expectation"] = "random_model"
+    learn_logvar_bounds: bool = False
+    min_logvar: float = -10.0
+    max_logvar: float = 0.5
+
+    @model_validator(mode="after")
+    def _check(self) -> "DynamicsConfig":
+        if self.num_elites > self.ensemble_size:
+            raise ValueError(
+                f"num_elites ({self.num_elites}) must be <= ensemble_size ({self.ensemble_size})"
+            )
+        if self.min_logvar >= self.max_logvar:
+            raise ValueError("min_logvar must be smaller than max_logvar")
+        return self
+
+
+class ModelTrainingConfig(_Section):
+    """How the ensemble is fitted after each ``train.freq_train_model`` steps."""
+
+    lr: float = Field(7.5e-4, gt=0)
+    weight_decay: float = Field(3e-5, ge=0)
+    batch_size: int = Field(256, ge=1)
+    num_epochs: int = Field(25, ge=1)
+    patience: int = Field(25, ge=1)
+    validation_ratio: float = Field(0.0, ge=0, lt=1)
+    bootstrap: bool = True
+    improvement_threshold: float = Field(0.01, ge=0)
+
+
+class PlannerConfig(_Section):
+    """MPC with CEM over action sequences (thesis Alg. 2.2) and trajectory sampling."""
+
+    optimizer: Literal["cem"] = "cem"
+    horizon: int = Field(15, ge=1)
+    population_size: int = Field(350, ge=2)
+    num_iterations: int = Field(5, ge=1)
+    elite_ratio: float = Field(0.1, gt=0, le=1)
+    alpha: float = Field(0.1, ge=0, lt=1)
+    clipped_normal: bool = False
+    return_mean_elites: bool = True
+    num_particles: int = Field(20, ge=1)
+
+
+class TrainConfig(_Section):
+    """The outer loop: how many environment steps, and when to train and checkpoint."""
+
+    num_steps: int = Field(3000, ge=1)
+    trial_length: int = Field(200, ge=1)
+    initial_exploration_steps: int | None = Field(
+        None, ge=0, description="random-action steps before the first training; null = trial_length"
+    )
+    freq_train_model: int = Field(50, ge=1)
+    freq_model_checkpoint: int = Field(200, ge=1)
+
+    @property
+    def random_steps(self) -> int:
+        """Steps of the initial random trial (SPEC: one trial of random actions)."""
+        if self.initial_exploration_steps is None:
+            return self.trial_length
+        return self.initial_exploration_steps
+
+
+class ExplorationConfig(_Section):
+    """Ensemble-disagreement exploration (thesis ch. 3); used by the ``explore-*`` agents."""
+
+    uncertainty_map: Literal["identity", "log1p", "sqrt", "tanh"] = "log1p"
+    reward_map: Literal["identity", "log1p", "sqrt", "tanh"] = "identity"
+    normalize_variance: bool = False
+    num_uncertainty_trajectories: int = Field(3, ge=1)
+    uncertainty_sample_freq: int | None = Field(None, ge=1)
+    adaptive_uncertainty_freq: bool = True
+    epsilon_smoothing: float = Field(1.0, gt=0, le=1)
+
+
+class ExperimentConfig(_Section):
+    """One run: a task, an agent, a seed, and the settings of every component."""
+
+    task: str
+    agent: Literal["pets", "explore-random", "explore-policy", "random"] = "pets"
+    preset: str = "thesis"
+    seed: int = Field(0, ge=0)
+    device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$")
+    dynamics: DynamicsConfig = DynamicsConfig()
+    model_training: ModelTrainingConfig = ModelTrainingConfig()
+    planner: PlannerConfig = PlannerConfig()
+    train: TrainConfig = TrainConfig()
+    exploration: ExplorationConfig = ExplorationConfig()
+
+    @model_validator(mode="after")
+    def _check(self) -> "ExperimentConfig":
+        if self.agent in EXPLORATION_AGENTS and self.dynamics.ensemble_size < 2:
+            raise ValueError(
+                f"agent {self.agent} needs dynamics.ensemble_size >= 2: the exploration reward "
+                "is the variance across ensemble members (eq. 3.1), undefined for one member"
+            )
+        return self
+
+    def to_yaml(self) -> str:
+        """The fully resolved configuration, as written to a run's ``config.yaml``."""
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+# --------------------------------------------------------------------------- loading
+
+PRESET_ROOT = resources.files("mbexplore") / "presets"
+_OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*=.*$")
+
+
+def task_presets(task: str) -> list[str]:
+    """Names of the presets shipped for ``task`` (``thesis`` first)."""
+    folder = PRESET_ROOT / "tasks" / task
+    if not folder.is_dir():
+        return []
+    names = sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
+    return sorted(names, key=lambda n: (n != "thesis", n))
+
+
+def _load_yaml(text: str, where: str) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{where}: not valid YAML ({str(err).splitlines()[0]})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping of keys, got {type(data).__name__}")
+    return data
+
+
+def parse_overrides(overrides: list[str]) -> dict[str, Any]:
+    """Turn ``["planner.horizon=20", ...]`` into a nested dict (values parsed as YAML)."""
+    for item in overrides:
+        if not _OVERRIDE.match(item):
+            raise ConfigError(
+                f"malformed override '{item}': expected key=value with a dotted key, "
+                "e.g. planner.horizon=20"
+            )
+    try:
+        return OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)))  # type: ignore[return-value]
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"malformed override: {str(err).splitlines()[0]}") from None
+
+
+def _format_error(err: ValidationError) -> str:
+    parts = []
+    for item in err.errors():
+        loc = ".".join(str(p) for p in item["loc"])
+        if item["type"] == "extra_forbidden":
+            allowed = _allowed_keys(item["loc"][:-1])
+            parts.append(f"unknown key '{loc}' (allowed here: {', '.join(allowed)})")
+        elif item["type"] == "missing":
+            parts.append(f"missing key '{loc}'")
+        else:
+            msg = item["msg"].removeprefix("Value error, ")
+            got = item.get("input")
+            shown = "" if isinstance(got, dict) or not loc else f" (got {got!r})"
+            parts.append(f"{loc + ': ' if loc else ''}{msg}{shown}")
+    return "invalid configuration: " + "; ".join(parts)
+
+
+def _allowed_keys(loc: tuple) -> list[str]:
+    model: type[BaseModel] = ExperimentConfig
+    for part in loc:
+        field = model.model_fields.get(str(part))
+        if field is None or not isinstance(field.annotation, type) or not issubclass(
+            field.annotation, BaseModel
+        ):
+            return []
+        model = field.annotation
+    return list(model.model_fields)
+
+
+def validate(data: dict[str, Any]) -> ExperimentConfig:
+    """Validate a plain nested dict; raise :class:`ConfigError` with one line on failure."""
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(err)) from None
+
+
+def load_config(
+    task: str,
+    agent: str = "pets",
+    *,
+    preset: str = "thesis",
+    config_file: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    known_tasks: list[str] | None = None,
+) -> ExperimentConfig:
+    """Assemble and validate a run configuration from its layers (see module docstring)."""
+    if known_tasks is not None and task not in known_tasks:
+        raise ConfigError(f"unknown task '{task}' (allowed: {', '.join(known_tasks)})")
+    if agent not in AGENTS:
+        raise ConfigError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
+    presets = task_presets(task)
+    if preset not in presets:
+        raise ConfigError(
+            f"unknown preset '{preset}' for task '{task}' (allowed: {', '.join(presets) or 'none'})"
+        )
+    task_layer = _load_yaml(
+        (PRESET_ROOT / "tasks" / task / f"{preset}.yaml").read_text(), f"preset {task}/{preset}"
+    )
+    per_agent = task_layer.pop("per_agent", {}) or {}
+    agent_file = PRESET_ROOT / "agents" / f"{agent}.yaml"
+    agent_layer = _load_yaml(agent_file.read_text(), f"agent preset {agent}") if agent_file.is_file() else {}
+    layers: list[dict[str, Any]] = [
+        {"task": task, "agent": agent, "preset": preset},
+        task_layer,
+        agent_layer,
+        per_agent.get(agent, {}) or {},
+    ]
+    if config_file is not None:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ConfigError(f"config file '{path}' does not exist")
+        user = _load_yaml(path.read_text(), str(path))
+        for key in ("task", "agent", "preset"):
+            if key in user and user[key] != layers[0][key]:
+                raise ConfigError(
+                    f"{path}: '{key}: {user[key]}' conflicts with the command line ('{layers[0][key]}')"
+                )
+        layers.append(user)
+    layers.append(parse_overrides(list(overrides)))
+    try:
+        merged = OmegaConf.to_container(OmegaConf.merge(*[OmegaConf.create(x) for x in layers]))
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"cannot merge configuration: {str(err).splitlines()[0]}") from None
+    return validate(merged)  # type: ignore[arg-type]
+
+
+def load_run_config(path: str | Path) -> ExperimentConfig:
+    """Read back a run directory's resolved ``config.yaml``."""
+    path = Path(path)
+    return validate(_load_yaml(path.read_text(), str(path)))

@@ -1,0 +1,179 @@
+"""The dynamics model: task preprocessing + input normalization + the ensemble.
+
+``DynamicsModel`` turns ``(obs, action)`` into normalized model inputs, turns
+``(obs, next_obs)`` into training targets (deltas, except the task's no-delta
+dims), and steps batches of particles forward with one of the three
+propagation rules of trajectory sampling (PETS 4; SPEC):
+
+* ``random_model`` (TS1, the thesis's): every model step, particles are dealt
+  afresh to the members, balanced so each member gets the same number;
+* ``fixed_model`` (TSinf): one dealing per planned trajectory, kept for all steps;
+* ``expectation``: the average of the members' means, no sampling.
+
+A dealing is a permutation ``perm`` of the (padded) particle indices: member
+``k`` evaluates the particles ``perm[k*G:(k+1)*G]`` (``G`` = group size), so
+the members run as one batched forward over ``(E, G, in)`` and each particle
+costs one member evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from mbexplore.models.ensemble import GaussianEnsemble
+from mbexplore.models.normalizer import Normalizer
+from mbexplore.tasks.base import ObsTransform
+
+PROPAGATIONS = ("random_model", "fixed_model", "expectation")
+
+
+class DynamicsModel(nn.Module):
+    """A probabilistic ensemble over the task's state deltas.
+
+    Args:
+        ensemble: the batched Gaussian MLPs; ``in_size`` = model-input features + action dim.
+        obs_dim / action_dim: sizes of the raw observation and action.
+        obs_to_model_input: task preprocessing of observations, (N, O) -> (N, I).
+        no_delta_dims: dims of the observation predicted directly, not as a delta.
+        num_elites: members used for propagation (the best on validation).
+        propagation: one of :data:`PROPAGATIONS`.
+    """
+
+    def __init__(
+        self,
+        ensemble: GaussianEnsemble,
+        obs_dim: int,
+        action_dim: int,
+        obs_to_model_input: ObsTransform,
+        no_delta_dims: tuple[int, ...] = (),
+        num_elites: int | None = None,
+        propagation: str = "random_model",
+    ):
+        super().__init__()
+        if propagation not in PROPAGATIONS:
+            raise ValueError(f"unknown propagation '{propagation}' (allowed: {', '.join(PROPAGATIONS)})")
+        self.ensemble = ensemble
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.obs_to_model_input = obs_to_model_input
+        self.propagation = propagation
+        self.normalizer = Normalizer(ensemble.in_size)
+        delta_mask = torch.ones(obs_dim, dtype=torch.bool)
+        delta_mask[list(no_delta_dims)] = False
+        self.register_buffer("delta_mask", delta_mask)
+        n_elites = ensemble.ensemble_size if num_elites is None else num_elites
+        self.register_buffer("elites", torch.arange(n_elites))
+
+    @property
+    def ensemble_size(self) -> int:
+        return self.ensemble.ensemble_size
+
+    @property
+    def num_elites(self) -> int:
+        return int(self.elites.numel())
+
+    def _elite_members(self) -> torch.Tensor | None:
+        """Member index tensor for the ensemble forward, or None when all members are elites."""
+        return None if self.num_elites == self.ensemble_size else self.elites
+
+    # ------------------------------------------------------------ data transforms
+
+    def raw_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Unnormalized model input: (N, O), (N, A) -> (N, I + A)."""
+        return torch.cat([self.obs_to_model_input(obs), action], dim=-1)
+
+    def model_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Normalized model input: (N, O), (N, A) -> (N, I + A)."""
+        return self.normalizer.normalize(self.raw_input(obs, action))
+
+    def target(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """Training target: ``next_obs - obs`` on delta dims, ``next_obs`` on the others. (N, O)."""
+        return torch.where(self.delta_mask, next_obs - obs, next_obs)
+
+    def to_next_obs(self, obs: torch.Tensor, predicted_target: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`target`: (N, O), (N, O) -> (N, O)."""
+        return torch.where(self.delta_mask, obs + predicted_target, predicted_target)
+
+    # ------------------------------------------------------------ forward passes
+
+    def predict_all_members(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every member on every input: (N, O), (N, A) -> mean, logvar (B, N, O) of the target."""
+        x = self.model_input(obs, action)
+        return self.ensemble(x.unsqueeze(0).expand(self.ensemble_size, *x.shape))
+
+    def draw_assignment(self, num_particles: int, generator: torch.Generator) -> torch.Tensor:
+        """A balanced random dealing of ``num_particles`` particles to the elites (padded perm)."""
+        group = math.ceil(num_particles / self.num_elites)
+        return torch.randperm(group * self.num_elites, generator=generator, device=generator.device)
+
+    def member_of_particle(self, assignment: torch.Tensor, num_particles: int) -> torch.Tensor:
+        """Which member (index into all B) steps each particle under ``assignment``: (N,)."""
+        group = assignment.numel() // self.num_elites
+        slot = torch.empty_like(assignment)
+        slot[assignment] = torch.arange(assignment.numel(), device=assignment.device)
+        return self.elites[slot[:num_particles] // group]
+
+    def step(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        generator: torch.Generator,
+        assignment: torch.Tensor | None = None,
+        with_disagreement: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Sample next observations for a batch of particles.
+
+        Args:
+            obs: (N, O) current particle states; action: (N, A).
+            generator: source of the dealing (``random_model``) and the Gaussian noise.
+            assignment: a dealing from :meth:`draw_assignment` (``fixed_model``); drawn
+                here when None.
+            with_disagreement: also return the eq. 3.1 variance across all B members'
+                means per particle. The same all-member forward then also gives each
+                particle's own member's output, so this costs B evaluations per
+                particle, not B + 1.
+
+        Returns:
+            next_obs (N, O), and the disagreement (N,) or None.
+        """
+        n = obs.shape[0]
+        if self.propagation == "expectation":
+            mean, _ = self.predict_all_members(obs, action)
+            prediction = mean[self.elites].mean(dim=0)
+            disagreement = _member_variance(mean) if with_disagreement else None
+            return self.to_next_obs(obs, prediction), disagreement
+
+        if assignment is None:
+            assignment = self.draw_assignment(n, generator)
+        disagreement = None
+        if with_disagreement:
+            mean_all, logvar_all = self.predict_all_members(obs, action)
+            member = self.member_of_particle(assignment, n).view(1, n, 1).expand(1, n, self.obs_dim)
+            mean = mean_all.gather(0, member).squeeze(0)
+            logvar = logvar_all.gather(0, member).squeeze(0)
+            disagreement = _member_variance(mean_all)
+        else:
+            x = self.model_input(obs, action)
+            padded = assignment.numel()
+            if padded > n:
+                x = torch.cat([x, x.new_zeros(padded - n, x.shape[1])])
+            grouped = x[assignment].view(self.num_elites, padded // self.num_elites, x.shape[1])
+            mean_g, logvar_g = self.ensemble(grouped, self._elite_members())
+            mean = torch.empty(padded, self.obs_dim, dtype=mean_g.dtype, device=mean_g.device)
+            logvar = torch.empty_like(mean)
+            mean[assignment] = mean_g.reshape(padded, self.obs_dim)
+            logvar[assignment] = logvar_g.reshape(padded, self.obs_dim)
+            mean, logvar = mean[:n], logvar[:n]
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        prediction = mean + torch.exp(0.5 * logvar) * noise
+        return self.to_next_obs(obs, prediction), disagreement
+
+
+def _member_variance(mean: torch.Tensor) -> torch.Tensor:
+    """Eq. 3.1: unbiased variance across members of the predicted means, averaged over dims.
+
+    mean: (B, N, O) -> (N,).
+    """
+    return mean.var(dim=0, unbiased=True).mean(dim=-1)

@@ -1,0 +1,108 @@
+"""The probabilistic ensemble: B Gaussian MLPs evaluated in one batched op per layer.
+
+Every layer holds the weights of all members stacked as ``(B, in, out)``, so a
+forward pass is a chain of ``torch.baddbmm`` calls over the member dimension
+and never a Python loop over members (PETS, Chua et al. 2018; thesis 2.1.3).
+Each member outputs the mean and the log-variance of a diagonal Gaussian over
+the model target (the state delta), with the log-variance soft-clamped between
+bounds (PETS appendix A.1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+class EnsembleLinear(nn.Module):
+    """``B`` independent affine maps applied at once: (B, N, in) -> (B, N, out)."""
+
+    def __init__(self, ensemble_size: int, in_size: int, out_size: int, generator: torch.Generator | None = None):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(ensemble_size, in_size, out_size))
+        self.bias = nn.Parameter(torch.zeros(ensemble_size, 1, out_size))
+        # Truncated normal with std 1 / (2 sqrt(in)), as PETS and mbrl-lib initialize.
+        nn.init.trunc_normal_(self.weight, std=1.0 / (2.0 * math.sqrt(in_size)), a=-2.0 / (2.0 * math.sqrt(in_size)), b=2.0 / (2.0 * math.sqrt(in_size)), generator=generator)
+
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (B', N, in) -> (B', N, out); ``members`` (B',) selects a subset of members."""
+        weight, bias = self.weight, self.bias
+        if members is not None:
+            weight, bias = weight[members], bias[members]
+        return torch.baddbmm(bias, x, weight)
+
+
+class GaussianEnsemble(nn.Module):
+    """B probabilistic MLPs: input (B, N, in) -> mean and log-variance (B, N, out).
+
+    Args:
+        in_size: width of the (normalized) model input.
+        out_size: width of the target.
+        ensemble_size: number of members B.
+        hidden_size / num_hidden_layers: the MLP's hidden layers (SPEC: 4 x 200).
+        activation: name in :data:`ACTIVATIONS`.
+        learn_logvar_bounds: whether the soft-clamp bounds are trained.
+        min_logvar / max_logvar: initial (or fixed) log-variance bounds.
+        generator: seeds the weight initialization.
+    """
+
+    def __init__(
+        self,
+        in_size: int,
+        out_size: int,
+        ensemble_size: int = 5,
+        hidden_size: int = 200,
+        num_hidden_layers: int = 4,
+        activation: str = "silu",
+        learn_logvar_bounds: bool = False,
+        min_logvar: float = -10.0,
+        max_logvar: float = 0.5,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self.in_size, self.out_size, self.ensemble_size = in_size, out_size, ensemble_size
+        sizes = [in_size] + [hidden_size] * num_hidden_layers
+        self.hidden = nn.ModuleList(
+            EnsembleLinear(ensemble_size, a, b, generator) for a, b in zip(sizes[:-1], sizes[1:])
+        )
+        self.activation = ACTIVATIONS[activation]()
+        # One head gives mean and log-variance together: one matmul instead of two.
+        self.head = EnsembleLinear(ensemble_size, hidden_size, 2 * out_size, generator)
+        self.min_logvar = nn.Parameter(torch.full((1, out_size), float(min_logvar)), requires_grad=learn_logvar_bounds)
+        self.max_logvar = nn.Parameter(torch.full((1, out_size), float(max_logvar)), requires_grad=learn_logvar_bounds)
+
+    @property
+    def learn_logvar_bounds(self) -> bool:
+        return self.min_logvar.requires_grad
+
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (B', N, in) with B' = B, or B' = len(members) -> mean, logvar: (B', N, out)."""
+        h = x
+        for layer in self.hidden:
+            h = self.activation(layer(h, members))
+        out = self.head(h, members)
+        mean, raw_logvar = out[..., : self.out_size], out[..., self.out_size :]
+        # Soft clamp (PETS A.1): smooth, so gradients still flow near the bounds.
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+    def gaussian_nll(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Gaussian negative log-likelihood (thesis eq. 2.5), summed over members.
+
+        x: (B, N, in); target: (B, N, out). Each member's loss is averaged over its
+        batch and target dims (up to the constant log 2 pi); when the bounds are
+        learned, PETS's 0.01 * (sum max - sum min) keeps them from drifting apart.
+        """
+        mean, logvar = self(x)
+        inv_var = torch.exp(-logvar)
+        per_member = ((mean - target) ** 2 * inv_var + logvar).mean(dim=(1, 2))
+        loss = per_member.sum()
+        if self.learn_logvar_bounds:
+            loss = loss + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+        return loss

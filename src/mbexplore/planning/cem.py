@@ -1,0 +1,89 @@
+"""The cross-entropy method over action sequences (thesis Alg. 2.2).
+
+The optimizer knows nothing of models or environments: it maximizes an
+``objective(population (P, H, A)) -> (P,)`` over sequences inside box bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+Objective = Callable[[torch.Tensor], torch.Tensor]
+"""``objective(population (P, H, A)) -> values (P,)``, higher is better."""
+
+
+class CEMOptimizer:
+    """CEM with momentum, as the thesis ran it (mbrl-lib's ``CEMOptimizer``).
+
+    Each iteration samples ``population_size`` sequences from a diagonal
+    Gaussian, keeps the ``ceil(elite_ratio * population_size)`` best and moves
+    the Gaussian towards them: ``mu <- alpha mu + (1 - alpha) mean(elites)``,
+    likewise the variance (``alpha`` is the momentum). Sampling is either a
+    normal clipped to the bounds (``clipped_normal``) or a normal truncated at
+    2 std whose variance is shrunk so that 2 std stay within the bounds.
+
+    A candidate whose value is NaN is given -inf: it can never be an elite
+    unless every candidate is broken.
+    """
+
+    def __init__(
+        self,
+        num_iterations: int,
+        population_size: int,
+        elite_ratio: float,
+        alpha: float,
+        lower_bound: torch.Tensor,
+        upper_bound: torch.Tensor,
+        clipped_normal: bool = False,
+        return_mean_elites: bool = True,
+    ):
+        self.num_iterations = num_iterations
+        self.population_size = population_size
+        self.num_elites = max(1, math.ceil(elite_ratio * population_size))
+        self.alpha = alpha
+        self.lower_bound, self.upper_bound = lower_bound, upper_bound  # (A,)
+        self.clipped_normal = clipped_normal
+        self.return_mean_elites = return_mean_elites
+
+    def initial_variance(self, horizon: int) -> torch.Tensor:
+        """(H, A): a quarter of the action range as std, i.e. ``(ub - lb)^2 / 16``."""
+        return ((self.upper_bound - self.lower_bound) ** 2 / 16).expand(horizon, -1).clone()
+
+    def _sample(self, mu: torch.Tensor, var: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        shape = (self.population_size, *mu.shape)
+        if self.clipped_normal:
+            noise = torch.randn(shape, generator=generator, device=mu.device, dtype=mu.dtype)
+            return torch.clamp(mu + noise * var.sqrt(), self.lower_bound, self.upper_bound)
+        # Shrink the variance so mu +- 2 std stays inside the bounds, then truncate at 2 std.
+        room = torch.minimum(mu - self.lower_bound, self.upper_bound - mu)
+        constrained_var = torch.minimum((room / 2) ** 2, var)
+        noise = torch.empty(shape, device=mu.device, dtype=mu.dtype)
+        torch.nn.init.trunc_normal_(noise, mean=0.0, std=1.0, a=-2.0, b=2.0, generator=generator)
+        return noise * constrained_var.sqrt() + mu
+
+    def optimize(self, objective: Objective, initial_mean: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Maximize ``objective`` starting from ``initial_mean`` (H, A); returns a sequence (H, A).
+
+        The returned sequence is the final (momentum-updated) mean of the elites,
+        or with ``return_mean_elites=False`` the best single sequence seen.
+        """
+        mu = initial_mean.clone()
+        var = self.initial_variance(mu.shape[0]).to(mu)
+        best_value = torch.tensor(-math.inf, device=mu.device)
+        best = mu.clone()
+        for _ in range(self.num_iterations):
+            population = self._sample(mu, var, generator)
+            values = objective(population)
+            values = torch.where(torch.isnan(values), torch.full_like(values, -math.inf), values)
+            elite_values, elite_idx = values.topk(self.num_elites)
+            elites = population[elite_idx]
+            mu = self.alpha * mu + (1 - self.alpha) * elites.mean(dim=0)
+            var = self.alpha * var + (1 - self.alpha) * elites.var(dim=0, unbiased=False)
+            # Tensor ops rather than a Python `if`, so no device synchronization.
+            improved = elite_values[0] > best_value
+            best = torch.where(improved, elites[0], best)
+            best_value = torch.maximum(elite_values[0], best_value)
+        return mu if self.return_mean_elites else best

@@ -1,0 +1,2 @@
+# Agent preset: pets (task presets carry the thesis's hyperparameters).
+agent: pets

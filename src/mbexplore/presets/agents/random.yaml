@@ -1,0 +1,2 @@
+# Agent preset: random (task presets carry the thesis's hyperparameters).
+agent: random

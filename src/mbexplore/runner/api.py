@@ -1,0 +1,81 @@
+"""Starting and resuming runs: the entry points the CLI and Python users call."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mbexplore.config import ExperimentConfig, load_run_config
+from mbexplore.runner.loop import RunSummary, TrainingRun, write_config
+from mbexplore.runner.run_dir import RunDirectory
+from mbexplore.tasks import Task
+
+
+class RunDirectoryError(RuntimeError):
+    """The run directory cannot be used as asked (one line for the user)."""
+
+
+def default_run_dir(config: ExperimentConfig, root: str | Path = "runs") -> Path:
+    """``runs/<task>/<agent>/seed_<n>``."""
+    return Path(root) / config.task / config.agent / f"seed_{config.seed}"
+
+
+def start_run(
+    config: ExperimentConfig, run_dir: str | Path, *, task: Task | None = None, overwrite: bool = False
+) -> TrainingRun:
+    """A new run in ``run_dir``. An existing run there is replaced only with ``overwrite``."""
+    directory = RunDirectory(run_dir)
+    status = directory.status()["status"]
+    occupied = status in ("running", "finished") or (
+        directory.path.is_dir() and any(directory.path.iterdir())
+    )
+    if occupied and not overwrite:
+        hint = "--resume to continue it, " if status == "running" else ""
+        what = {"finished": "a finished run", "running": "an unfinished run"}.get(status, "files")
+        raise RunDirectoryError(
+            f"{directory.path} already holds {what}; use {hint}--overwrite to replace it, or another --out"
+        )
+    run = TrainingRun(config, directory, task)  # builds everything before anything is written
+    if directory.path.exists():
+        directory.remove()
+    directory.path.mkdir(parents=True)
+    write_config(directory, config)
+    directory.write_status("running", env_step=0, episodes=0)
+    return run
+
+
+def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int | None = None) -> TrainingRun:
+    """Continue the run in ``run_dir`` from its last checkpoint (or from the start if it has none).
+
+    ``num_steps`` may extend a run beyond its configured length.
+    """
+    directory = RunDirectory(run_dir)
+    if not directory.config_path.is_file():
+        raise RunDirectoryError(f"{directory.path} is not a run directory (no config.yaml)")
+    config = load_run_config(directory.config_path)
+    if num_steps is not None and num_steps != config.train.num_steps:
+        if num_steps < config.train.num_steps:
+            raise RunDirectoryError(
+                f"--steps {num_steps} is below the run's train.num_steps={config.train.num_steps}; a resume can only extend"
+            )
+        config.train.num_steps = num_steps
+    run = TrainingRun(config, directory, task)
+    if not run.load_checkpoint():
+        # Killed before its first checkpoint: start over, keeping nothing half-done.
+        for log in (run.results, run.model_log):
+            log.path.unlink(missing_ok=True)
+    write_config(directory, config)
+    directory.write_status("running", env_step=run.env_step, episodes=run.episode)
+    return run
+
+
+def train(
+    config: ExperimentConfig,
+    *,
+    task: Task | None = None,
+    run_dir: str | Path | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> RunSummary:
+    """Train one run to completion and return its summary (the Python API)."""
+    path = Path(run_dir) if run_dir is not None else default_run_dir(config)
+    return start_run(config, path, task=task, overwrite=overwrite).run(progress=progress)

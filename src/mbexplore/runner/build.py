@@ -1,0 +1,108 @@
+"""Building a run's parts from a validated config: model, trainer, planner, agents.
+
+Kept apart from the loop so that the analysis tools (checkpoint evaluation,
+uncertainty) and the benchmarks build exactly the parts training used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mbexplore.config import ExperimentConfig
+from mbexplore.models import DynamicsModel, EnsembleTrainer, GaussianEnsemble
+from mbexplore.planning import CEMOptimizer, MPCAgent, TrajectorySampler
+from mbexplore.planning.trajectory_sampling import StepObjective
+from mbexplore.tasks import Task
+from mbexplore.tasks.base import RewardFn
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` is CUDA when available, else the CPU; ``cuda`` without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device '{name}' requested but torch sees no CUDA device (allowed here: auto, cpu)")
+    return torch.device(name)
+
+
+def seeded_generator(seed_sequence: np.random.SeedSequence, device: torch.device) -> torch.Generator:
+    generator = torch.Generator(device=device)
+    generator.manual_seed(int(seed_sequence.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)))
+    return generator
+
+
+def build_model(config: ExperimentConfig, task: Task, device: torch.device, generator: torch.Generator) -> DynamicsModel:
+    """The probabilistic ensemble of SPEC, its weights drawn from ``generator`` (on the CPU)."""
+    d = config.dynamics
+    ensemble = GaussianEnsemble(
+        in_size=task.model_input_obs_dim + task.action_dim,
+        out_size=task.obs_dim,
+        ensemble_size=d.ensemble_size,
+        hidden_size=d.hidden_size,
+        num_hidden_layers=d.num_hidden_layers,
+        activation=d.activation,
+        learn_logvar_bounds=d.learn_logvar_bounds,
+        min_logvar=d.min_logvar,
+        max_logvar=d.max_logvar,
+        generator=generator,
+    )
+    model = DynamicsModel(
+        ensemble,
+        obs_dim=task.obs_dim,
+        action_dim=task.action_dim,
+        obs_to_model_input=task.obs_to_model_input,
+        no_delta_dims=task.no_delta_dims,
+        num_elites=d.num_elites,
+        propagation=d.propagation,
+    )
+    return model.to(device)
+
+
+def build_model_trainer(config: ExperimentConfig, model: DynamicsModel) -> EnsembleTrainer:
+    t = config.model_training
+    return EnsembleTrainer(
+        model,
+        lr=t.lr,
+        weight_decay=t.weight_decay,
+        batch_size=t.batch_size,
+        num_epochs=t.num_epochs,
+        patience=t.patience,
+        validation_ratio=t.validation_ratio,
+        bootstrap=t.bootstrap,
+        improvement_threshold=t.improvement_threshold,
+    )
+
+
+def build_mpc_agent(
+    config: ExperimentConfig,
+    task: Task,
+    model: DynamicsModel,
+    action_low: np.ndarray,
+    action_high: np.ndarray,
+    generator: torch.Generator,
+    reward_fn: RewardFn | None = None,
+    step_objective: StepObjective | None = None,
+) -> MPCAgent:
+    """MPC with CEM over trajectory-sampled returns; ``reward_fn`` defaults to the task's."""
+    p = config.planner
+    device = model.delta_mask.device
+    sampler = TrajectorySampler(
+        model,
+        reward_fn or task.reward_fn,
+        task.termination_fn,
+        num_particles=p.num_particles,
+        generator=generator,
+        step_objective=step_objective,
+    )
+    optimizer = CEMOptimizer(
+        num_iterations=p.num_iterations,
+        population_size=p.population_size,
+        elite_ratio=p.elite_ratio,
+        alpha=p.alpha,
+        lower_bound=torch.as_tensor(action_low, dtype=torch.float32, device=device),
+        upper_bound=torch.as_tensor(action_high, dtype=torch.float32, device=device),
+        clipped_normal=p.clipped_normal,
+        return_mean_elites=p.return_mean_elites,
+    )
+    return MPCAgent(optimizer, sampler, horizon=p.horizon, device=device)

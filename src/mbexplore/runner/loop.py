@@ -1,0 +1,299 @@
+"""The training loop (PETS; thesis Alg. 3.1), with exact checkpoint and resume.
+
+One environment step, in order:
+
+1. reset the environment (and the agent's warm start) if the last episode ended;
+2. after the random trial, every ``freq_train_model`` steps: refit the model;
+3. act: random during the first ``initial_exploration_steps`` steps, then MPC;
+4. step the environment and store the transition;
+5. at an episode's end, log it; every ``freq_model_checkpoint`` steps, checkpoint.
+
+Every random draw comes from generators seeded from the run's seed, and all of
+them are saved in the checkpoint with the environment, the model, its Adam
+state, the buffer and the agent's warm start, so a resumed run continues with
+exactly the numbers the uninterrupted run would have produced.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mbexplore.config import ExperimentConfig
+from mbexplore.data import ReplayBuffer
+from mbexplore.planning import RandomAgent
+from mbexplore.runner.build import build_model, build_model_trainer, build_mpc_agent, resolve_device, seeded_generator
+from mbexplore.runner.run_dir import MODEL_TRAIN_COLUMNS, RESULTS_COLUMNS, RunDirectory, atomic_torch_save, atomic_write_text
+from mbexplore.tasks import Task, get_task
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class RunSummary:
+    """What a finished (or stopped) run reports."""
+
+    run_dir: Path
+    env_steps: int
+    episodes: int
+    best_return: float
+    last_return: float
+    first_best_step: int | None  # env_step at the end of the first episode with the best return
+    wall_time_s: float
+
+
+class TrainingRun:
+    """All state of one training run, built from a validated config.
+
+    Args:
+        config: the run's configuration.
+        run_dir: where its files go (must exist; see :func:`prepare_run_dir`).
+        task: the task object; built from ``config.task`` when None (a user's own
+            task is passed here, see the README's Python API).
+    """
+
+    def __init__(self, config: ExperimentConfig, run_dir: RunDirectory, task: Task | None = None):
+        self.config = config
+        self.run_dir = run_dir
+        self.task = task or get_task(config.task, config.train.trial_length)
+        self.device = resolve_device(config.device)
+        streams = np.random.SeedSequence(config.seed).spawn(5)
+        model_init = seeded_generator(streams[0], torch.device("cpu"))
+        self.plan_generator = seeded_generator(streams[1], self.device)
+        self.train_rng = np.random.default_rng(streams[2])
+        self.action_rng = np.random.default_rng(streams[3])
+        self.env_seed = int(streams[4].generate_state(1)[0])
+
+        self.env = self.task.make_env()
+        low = np.asarray(self.env.action_space.low, dtype=np.float32)
+        high = np.asarray(self.env.action_space.high, dtype=np.float32)
+        self.model = build_model(config, self.task, self.device, model_init)
+        self.model_trainer = build_model_trainer(config, self.model)
+        self.mpc_agent = build_mpc_agent(config, self.task, self.model, low, high, self.plan_generator)
+        self.random_agent = RandomAgent(low, high, self.action_rng)
+        capacity = config.train.num_steps
+        self.buffer = ReplayBuffer(capacity, self.task.obs_dim, self.task.action_dim)
+
+        self.results = run_dir.csv_log("results.csv", RESULTS_COLUMNS)
+        self.model_log = run_dir.csv_log("model_train.csv", MODEL_TRAIN_COLUMNS)
+        # Loop state (all of it goes into the checkpoint).
+        self.env_step = 0
+        self.episode = 0
+        self.model_trainings = 0
+        self.obs: np.ndarray | None = None
+        self.episode_reward = 0.0
+        self.episode_length = 0
+        self.env_seeded = False
+        self.elapsed_before = 0.0
+        self.returns: list[float] = []
+        self.best_return = -float("inf")
+        self.first_best_step: int | None = None
+        self._tb = None
+        self._start = time.perf_counter()
+
+    # ------------------------------------------------------------------ the loop
+
+    @property
+    def uses_model(self) -> bool:
+        return self.config.agent != "random"
+
+    def wall_time(self) -> float:
+        return self.elapsed_before + time.perf_counter() - self._start
+
+    def run(self, progress: bool = True) -> RunSummary:
+        """Train until ``train.num_steps`` environment steps; returns the summary."""
+        cfg = self.config.train
+        self.results.ensure()
+        self.model_log.ensure()
+        bar = _progress_bar(cfg.num_steps, self.env_step, progress, self.config)
+        try:
+            while self.env_step < cfg.num_steps:
+                self._one_step(bar)
+        finally:
+            bar.close()
+            if self._tb is not None:
+                self._tb.close()
+        self.run_dir.write_status("finished", env_step=self.env_step, episodes=self.episode)
+        return self.summary()
+
+    def _one_step(self, bar) -> None:
+        cfg = self.config.train
+        if self.obs is None:
+            self.obs, _ = self.env.reset(seed=None if self.env_seeded else self.env_seed)
+            self.env_seeded = True
+            self.mpc_agent.reset()
+            self.episode_reward, self.episode_length = 0.0, 0
+        random_phase = self.env_step < cfg.random_steps or not self.uses_model
+        since_random = self.env_step - cfg.random_steps
+        if not random_phase and since_random % cfg.freq_train_model == 0:
+            self.train_model()
+        agent = self.random_agent if random_phase else self.mpc_agent
+        action = agent.act(self.obs)
+        next_obs, reward, terminated, truncated, _ = self.env.step(action)
+        self.env_step += 1
+        # The random trial ends after exactly `random_steps` steps (SPEC); an
+        # episode still running then is cut like a time limit.
+        truncated = bool(truncated) or (self.uses_model and self.env_step == cfg.random_steps)
+        self.buffer.add(self.obs, action, next_obs, float(reward), bool(terminated), truncated)
+        self.obs = next_obs
+        self.episode_reward += float(reward)
+        self.episode_length += 1
+        bar.update(1)
+        if terminated or truncated:
+            self._end_episode(bar)
+        if self.env_step % cfg.freq_model_checkpoint == 0 or self.env_step == cfg.num_steps:
+            self.save_checkpoint()
+        if not random_phase:
+            bar.set_postfix_str(self._postfix(agent.last_planning_time), refresh=False)
+
+    def _end_episode(self, bar) -> None:
+        self.episode += 1
+        row = {
+            "env_step": self.env_step,
+            "episode": self.episode,
+            "episode_reward": self.episode_reward,
+            "episode_length": self.episode_length,
+            "wall_time": round(self.wall_time(), 3),
+        }
+        self.results.append(row)
+        self.returns.append(self.episode_reward)
+        if self.episode_reward > self.best_return:
+            self.best_return, self.first_best_step = self.episode_reward, self.env_step
+        self.tensorboard.add_scalar("episode/reward", self.episode_reward, self.env_step)
+        self.tensorboard.add_scalar("episode/length", self.episode_length, self.env_step)
+        self.obs = None
+
+    def train_model(self) -> None:
+        """Refit the ensemble on the whole buffer (Alg. 3.1 line 4)."""
+        data = self.buffer.arrays()
+        as_tensor = lambda a: torch.as_tensor(a, device=self.device)  # noqa: E731
+        fit = self.model_trainer.fit(
+            as_tensor(data["obs"]), as_tensor(data["action"]), as_tensor(data["next_obs"]), self.train_rng
+        )
+        self.model_trainings += 1
+        self.model_log.append(
+            {
+                "env_step": self.env_step,
+                "epochs": fit.epochs,
+                "train_loss": fit.train_loss,
+                "val_score": fit.val_score,
+                "num_train": fit.num_train,
+                "num_val": fit.num_val,
+                "duration_s": round(fit.duration_s, 4),
+            }
+        )
+        self.tensorboard.add_scalar("model/train_loss", fit.train_loss, self.env_step)
+        self.tensorboard.add_scalar("model/val_score", fit.val_score, self.env_step)
+
+    def _postfix(self, planning_time: float) -> str:
+        last = f"{self.returns[-1]:.1f}" if self.returns else "-"
+        return f"plan {planning_time * 1000:.0f} ms/step, last return {last}"
+
+    @property
+    def tensorboard(self):
+        if self._tb is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.run_dir.tensorboard_dir), purge_step=self.env_step or None)
+        return self._tb
+
+    def summary(self) -> RunSummary:
+        return RunSummary(
+            run_dir=self.run_dir.path,
+            env_steps=self.env_step,
+            episodes=self.episode,
+            best_return=max(self.returns) if self.returns else float("nan"),
+            last_return=self.returns[-1] if self.returns else float("nan"),
+            first_best_step=self.first_best_step,
+            wall_time_s=self.wall_time(),
+        )
+
+    # ------------------------------------------------------------ checkpointing
+
+    def model_state(self) -> dict:
+        """What ``model_<step>.pt`` holds: enough to plan with the model later."""
+        return {
+            "version": CHECKPOINT_VERSION,
+            "env_step": self.env_step,
+            "task": self.config.task,
+            "agent": self.config.agent,
+            "model": self.model.state_dict(),
+        }
+
+    def save_checkpoint(self) -> None:
+        """Model snapshot for analysis, then the full state for resume (both atomic)."""
+        if self.uses_model:
+            atomic_torch_save(self.run_dir.model_checkpoint_path(self.env_step), self.model_state())
+        state = {
+            "version": CHECKPOINT_VERSION,
+            "env_step": self.env_step,
+            "episode": self.episode,
+            "model_trainings": self.model_trainings,
+            "model": self.model.state_dict(),
+            "optimizer": self.model_trainer.optimizer.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "plan_generator": self.plan_generator.get_state(),
+            "train_rng": self.train_rng.bit_generator.state,
+            "action_rng": self.action_rng.bit_generator.state,
+            "env": self.task.save_env_state(self.env),
+            "env_seeded": self.env_seeded,
+            "obs": self.obs,
+            "episode_reward": self.episode_reward,
+            "episode_length": self.episode_length,
+            "agent": self.mpc_agent.state_dict(),
+            "elapsed": self.wall_time(),
+            "returns": list(self.returns),
+            "best_return": self.best_return,
+            "first_best_step": self.first_best_step,
+        }
+        atomic_torch_save(self.run_dir.state_path, state)
+        self.tensorboard.flush()
+        self.run_dir.write_status("running", env_step=self.env_step, episodes=self.episode)
+
+    def load_checkpoint(self) -> bool:
+        """Restore the latest full state; False when the run has none yet."""
+        path = self.run_dir.state_path
+        if not path.exists():
+            return False
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise RuntimeError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
+        self.model.load_state_dict(state["model"])
+        self.model_trainer.optimizer.load_state_dict(state["optimizer"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.plan_generator.set_state(state["plan_generator"].cpu())
+        self.train_rng.bit_generator.state = state["train_rng"]
+        self.action_rng.bit_generator.state = state["action_rng"]
+        self.env = self.task.load_env_state(self.env, state["env"])
+        self.mpc_agent.load_state_dict(state["agent"])
+        for key in ("env_step", "episode", "model_trainings", "env_seeded", "obs", "episode_reward",
+                    "episode_length", "returns", "best_return", "first_best_step"):
+            setattr(self, key, state[key])
+        self.elapsed_before = state["elapsed"]
+        self._start = time.perf_counter()
+        # Rows logged after this checkpoint will be produced again.
+        self.results.truncate(self.episode)
+        self.model_log.truncate(self.model_trainings)
+        return True
+
+
+def _progress_bar(total: int, initial: int, enabled: bool, config: ExperimentConfig):
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        initial=initial,
+        disable=not enabled,
+        desc=f"{config.task}/{config.agent}/seed_{config.seed}",
+        unit="step",
+        dynamic_ncols=True,
+        mininterval=0.5,
+    )
+
+
+def write_config(run_dir: RunDirectory, config: ExperimentConfig) -> None:
+    atomic_write_text(run_dir.config_path, config.to_yaml())

@@ -1,0 +1,190 @@
+"""Run directories: their layout, atomic writes, CSV logs, and their status.
+
+Layout of ``runs/<task>/<agent>/seed_<n>/``::
+
+    config.yaml            the fully resolved configuration
+    status.json            {"status": "running" | "finished", "env_step": ...}
+    results.csv            one row per finished training episode
+    model_train.csv        one row per model training
+    tensorboard/           TensorBoard event files
+    checkpoints/
+        state.pt           the latest full training state (everything a resume needs)
+        model_<step>.pt    the model at every ``freq_model_checkpoint`` steps
+
+Every file but the append-only CSV logs and TensorBoard's event files is
+written to a temporary name and renamed into place, so a kill at any moment
+leaves either the old or the new version. The CSV logs may end with rows
+written after the last checkpoint (or half a row, after ``kill -9``); a resume
+cuts them back to the row counts recorded in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+RESULTS_COLUMNS = ("env_step", "episode", "episode_reward", "episode_length", "wall_time")
+MODEL_TRAIN_COLUMNS = ("env_step", "epochs", "train_loss", "val_score", "num_train", "num_val", "duration_s")
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def atomic_torch_save(path: Path, obj: Any) -> None:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+class CsvLog:
+    """An append-only CSV file with a fixed header; rows are flushed as they come."""
+
+    def __init__(self, path: Path, columns: Sequence[str]):
+        self.path, self.columns = path, tuple(columns)
+
+    def ensure(self) -> None:
+        if not self.path.exists():
+            atomic_write_text(self.path, ",".join(self.columns) + "\n")
+
+    def append(self, row: dict[str, Any]) -> None:
+        missing = set(self.columns) - set(row)
+        if missing:
+            raise KeyError(f"row for {self.path.name} lacks {sorted(missing)}")
+        line = io.StringIO()
+        csv.writer(line).writerow([_format(row[c]) for c in self.columns])
+        with open(self.path, "a", newline="") as handle:
+            handle.write(line.getvalue())
+            handle.flush()
+
+    def rows(self) -> list[dict[str, str]]:
+        """Complete rows (a trailing half-written line, from a kill, is left out)."""
+        if not self.path.exists():
+            return []
+        text = self.path.read_text()
+        lines = text.splitlines(keepends=True)
+        if lines and not lines[-1].endswith("\n"):
+            lines = lines[:-1]
+        reader = csv.DictReader(io.StringIO("".join(lines)))
+        return [row for row in reader if len(row) == len(self.columns) and None not in row.values()]
+
+    def truncate(self, num_rows: int) -> None:
+        """Keep the header and the first ``num_rows`` complete rows (atomically)."""
+        rows = self.rows()[:num_rows]
+        out = io.StringIO()
+        writer = csv.writer(out)
+        writer.writerow(self.columns)
+        for row in rows:
+            writer.writerow([row[c] for c in self.columns])
+        atomic_write_text(self.path, out.getvalue())
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+class RunDirectory:
+    """One run's folder (see the module docstring for its layout)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    # paths
+    @property
+    def config_path(self) -> Path:
+        return self.path / "config.yaml"
+
+    @property
+    def status_path(self) -> Path:
+        return self.path / "status.json"
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.path / "checkpoints"
+
+    @property
+    def state_path(self) -> Path:
+        return self.checkpoint_dir / "state.pt"
+
+    @property
+    def tensorboard_dir(self) -> Path:
+        return self.path / "tensorboard"
+
+    def model_checkpoint_path(self, env_step: int) -> Path:
+        return self.checkpoint_dir / f"model_{env_step:08d}.pt"
+
+    def model_checkpoints(self) -> list[tuple[int, Path]]:
+        """(env_step, path) of every saved model, in step order."""
+        if not self.checkpoint_dir.is_dir():
+            return []
+        found = []
+        for p in self.checkpoint_dir.glob("model_*.pt"):
+            try:
+                found.append((int(p.stem.split("_")[1]), p))
+            except (IndexError, ValueError):
+                continue
+        return sorted(found)
+
+    def csv_log(self, name: str, columns: Sequence[str]) -> CsvLog:
+        return CsvLog(self.path / name, columns)
+
+    # status
+    def status(self) -> dict[str, Any]:
+        """``{"status": "absent" | "empty" | "running" | "finished", ...}``."""
+        if not self.path.exists():
+            return {"status": "absent"}
+        if not self.status_path.exists():
+            return {"status": "empty"}
+        try:
+            return json.loads(self.status_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return {"status": "running"}
+
+    def write_status(self, status: str, **extra: Any) -> None:
+        atomic_write_text(self.status_path, json.dumps({"status": status, **extra}, indent=1) + "\n")
+
+    def is_finished(self) -> bool:
+        return self.status().get("status") == "finished"
+
+    def remove(self) -> None:
+        shutil.rmtree(self.path)

@@ -1,0 +1,92 @@
+"""What a task is: a gymnasium environment plus the pieces the planner needs.
+
+The planner never calls the real environment. It predicts next observations
+with the learned model and scores them with the task's reward and termination
+written as pure torch functions of ``(action, next_obs)`` (mbrl-lib's
+convention), so they run on whole batches of imagined particles at once.
+"""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import torch
+
+RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``reward(action (N, A), next_obs (N, O)) -> (N, 1)`` float."""
+TerminationFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``termination(action (N, A), next_obs (N, O)) -> (N, 1)`` bool."""
+ObsTransform = Callable[[torch.Tensor], torch.Tensor]
+"""``transform(obs (N, O)) -> model input features (N, I)``."""
+
+
+def no_termination(action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """For tasks that only end at their time limit: never terminated, shape (N, 1)."""
+    return torch.zeros(next_obs.shape[0], 1, dtype=torch.bool, device=next_obs.device)
+
+
+def identity_obs(obs: torch.Tensor) -> torch.Tensor:
+    return obs
+
+
+def pickle_env_state(env: gym.Env) -> bytes:
+    """Default snapshot of an environment for exact resume: the whole object.
+
+    Works for pure-Python environments (their physics state, step counter and
+    ``np_random`` all live in the object). Tasks whose simulator state does not
+    pickle provide their own ``save_env_state`` / ``load_env_state``.
+    """
+    return pickle.dumps(env)
+
+
+def unpickle_env_state(env: gym.Env, state: bytes) -> gym.Env:
+    return pickle.loads(state)
+
+
+@dataclass(frozen=True)
+class Task:
+    """A task: its environment factory and the planner's view of it.
+
+    Attributes:
+        name: the task's name on the command line.
+        make_env: builds a fresh environment, with the time limit applied.
+        reward_fn: planning reward, equal to the environment's reward on real transitions.
+        termination_fn: planning termination, equal to the environment's ``terminated``.
+        obs_dim / action_dim: sizes of observations and actions.
+        obs_to_model_input: preprocessing of observations into model input features.
+        no_delta_dims: observation dims whose model target is the next value itself,
+            not ``next - current`` (SPEC ``no_delta_list``).
+        reward_variants: named alternative rewards (transfer tasks, thesis 5.5).
+        description: one line for ``mbexplore tasks``.
+    """
+
+    name: str
+    make_env: Callable[[], gym.Env]
+    reward_fn: RewardFn
+    termination_fn: TerminationFn
+    obs_dim: int
+    action_dim: int
+    obs_to_model_input: ObsTransform = identity_obs
+    no_delta_dims: tuple[int, ...] = ()
+    reward_variants: Mapping[str, RewardFn] = field(default_factory=dict)
+    description: str = ""
+    save_env_state: Callable[[gym.Env], Any] = pickle_env_state
+    load_env_state: Callable[[gym.Env, Any], gym.Env] = unpickle_env_state
+
+    @property
+    def model_input_obs_dim(self) -> int:
+        """Width of ``obs_to_model_input`` applied to one observation."""
+        return int(self.obs_to_model_input(torch.zeros(1, self.obs_dim)).shape[-1])
+
+    def reward(self, variant: str | None = None) -> RewardFn:
+        """The reward to plan with: the task's own, or a named transfer variant."""
+        if variant is None or variant == "default":
+            return self.reward_fn
+        if variant not in self.reward_variants:
+            allowed = ", ".join(["default", *self.reward_variants])
+            raise KeyError(f"unknown reward variant '{variant}' for {self.name} (allowed: {allowed})")
+        return self.reward_variants[variant]
