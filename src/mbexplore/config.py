@@ -92,6 +92,9 @@ class PlannerConfig(_Section):
     clipped_normal: bool = False
     return_mean_elites: bool = True
     num_particles: int = Field(20, ge=1)
+    precision: Literal["fp32", "bf16", "fp16"] = Field(
+        "fp32", description="dtype of the model forward in planning; states and returns stay fp32"
+    )
 
 
 class TrainConfig(_Section):

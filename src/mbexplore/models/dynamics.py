@@ -18,6 +18,7 @@ costs one member evaluation.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -65,6 +66,35 @@ class DynamicsModel(nn.Module):
         self.register_buffer("delta_mask", delta_mask)
         n_elites = ensemble.ensemble_size if num_elites is None else num_elites
         self.register_buffer("elites", torch.arange(n_elites))
+        # Planning may run on a reduced-precision copy of the weights (bf16 on
+        # CPUs with AMX/AVX512-BF16 and on GPUs); states and returns stay fp32.
+        # The copy is not a submodule, so it is neither trained nor checkpointed.
+        self.planning_dtype = torch.float32
+        self._planning_copy: list[GaussianEnsemble] = []
+
+    def set_planning_dtype(self, dtype: torch.dtype) -> None:
+        """Plan in ``dtype`` (torch.float32 or torch.bfloat16 / float16)."""
+        self.planning_dtype = dtype
+        self.weights_changed()
+
+    def weights_changed(self) -> None:
+        """Refresh the reduced-precision planning copy; called after every training and load."""
+        self._planning_copy.clear()
+        if self.planning_dtype != torch.float32:
+            with torch.no_grad():
+                self._planning_copy.append(copy.deepcopy(self.ensemble).to(self.planning_dtype).requires_grad_(False))
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self.weights_changed()
+        return result
+
+    def _plan_forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ensemble forward used in planning, in ``planning_dtype``; outputs in fp32."""
+        if not self._planning_copy:
+            return self.ensemble(x, members)
+        mean, logvar = self._planning_copy[0](x.to(self.planning_dtype), members)
+        return mean.float(), logvar.float()
 
     @property
     def ensemble_size(self) -> int:
@@ -98,10 +128,15 @@ class DynamicsModel(nn.Module):
 
     # ------------------------------------------------------------ forward passes
 
-    def predict_all_members(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Every member on every input: (N, O), (N, A) -> mean, logvar (B, N, O) of the target."""
-        x = self.model_input(obs, action)
-        return self.ensemble(x.unsqueeze(0).expand(self.ensemble_size, *x.shape))
+    def predict_all_members(
+        self, obs: torch.Tensor, action: torch.Tensor, planning: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every member on every input: (N, O), (N, A) -> mean, logvar (B, N, O) of the target.
+
+        ``planning`` uses the planning precision; otherwise full fp32 weights.
+        """
+        x = self.model_input(obs, action).unsqueeze(0).expand(self.ensemble_size, *obs.shape[:1], -1)
+        return self._plan_forward(x) if planning else self.ensemble(x)
 
     def draw_assignment(self, num_particles: int, generator: torch.Generator) -> torch.Tensor:
         """A balanced random dealing of ``num_particles`` particles to the elites (padded perm)."""
@@ -140,7 +175,7 @@ class DynamicsModel(nn.Module):
         """
         n = obs.shape[0]
         if self.propagation == "expectation":
-            mean, _ = self.predict_all_members(obs, action)
+            mean, _ = self.predict_all_members(obs, action, planning=True)
             prediction = mean[self.elites].mean(dim=0)
             disagreement = _member_variance(mean) if with_disagreement else None
             return self.to_next_obs(obs, prediction), disagreement
@@ -149,7 +184,7 @@ class DynamicsModel(nn.Module):
             assignment = self.draw_assignment(n, generator)
         disagreement = None
         if with_disagreement:
-            mean_all, logvar_all = self.predict_all_members(obs, action)
+            mean_all, logvar_all = self.predict_all_members(obs, action, planning=True)
             member = self.member_of_particle(assignment, n).view(1, n, 1).expand(1, n, self.obs_dim)
             mean = mean_all.gather(0, member).squeeze(0)
             logvar = logvar_all.gather(0, member).squeeze(0)
@@ -160,7 +195,7 @@ class DynamicsModel(nn.Module):
             if padded > n:
                 x = torch.cat([x, x.new_zeros(padded - n, x.shape[1])])
             grouped = x[assignment].view(self.num_elites, padded // self.num_elites, x.shape[1])
-            mean_g, logvar_g = self.ensemble(grouped, self._elite_members())
+            mean_g, logvar_g = self._plan_forward(grouped, self._elite_members())
             mean = torch.empty(padded, self.obs_dim, dtype=mean_g.dtype, device=mean_g.device)
             logvar = torch.empty_like(mean)
             mean[assignment] = mean_g.reshape(padded, self.obs_dim)

@@ -85,6 +85,7 @@ class GaussianEnsemble(nn.Module):
         h = x
         for layer in self.hidden:
             h = self.activation(layer(h, members))
+            # (activations are not in-place: training needs their inputs for backward)
         out = self.head(h, members)
         mean, raw_logvar = out[..., : self.out_size], out[..., self.out_size :]
         # Soft clamp (PETS A.1): smooth, so gradients still flow near the bounds.

@@ -131,6 +131,7 @@ class EnsembleTrainer:
         ensemble.eval()
         final_scores = self._scores(x_eval, y_eval)
         model.elites.copy_(torch.argsort(final_scores)[: model.num_elites].sort().values)
+        model.weights_changed()
         return FitResult(
             epochs=epochs_run,
             train_loss=train_loss,

@@ -17,6 +17,9 @@ from mbexplore.tasks import Task
 from mbexplore.tasks.base import RewardFn
 
 
+PLANNING_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
 def resolve_device(name: str) -> torch.device:
     """``auto`` is CUDA when available, else the CPU; ``cuda`` without a GPU is an error."""
     if name == "auto":
@@ -87,6 +90,7 @@ def build_mpc_agent(
     """MPC with CEM over trajectory-sampled returns; ``reward_fn`` defaults to the task's."""
     p = config.planner
     device = model.delta_mask.device
+    model.set_planning_dtype(PLANNING_DTYPES[p.precision])
     sampler = TrajectorySampler(
         model,
         reward_fn or task.reward_fn,

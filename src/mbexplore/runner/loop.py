@@ -3,10 +3,11 @@
 One environment step, in order:
 
 1. reset the environment (and the agent's warm start) if the last episode ended;
-2. after the random trial, every ``freq_train_model`` steps: refit the model;
-3. act: random during the first ``initial_exploration_steps`` steps, then MPC;
-4. step the environment and store the transition;
-5. at an episode's end, log it; every ``freq_model_checkpoint`` steps, checkpoint.
+2. act: random during the first ``initial_exploration_steps`` steps, then MPC;
+3. step the environment and store the transition; at an episode's end, log it;
+4. at the end of the random trial and every ``freq_train_model`` steps after
+   it: refit the model;
+5. every ``freq_model_checkpoint`` steps: checkpoint.
 
 Every random draw comes from generators seeded from the run's seed, and all of
 them are saved in the checkpoint with the environment, the model, its Adam
@@ -128,9 +129,6 @@ class TrainingRun:
             self.mpc_agent.reset()
             self.episode_reward, self.episode_length = 0.0, 0
         random_phase = self.env_step < cfg.random_steps or not self.uses_model
-        since_random = self.env_step - cfg.random_steps
-        if not random_phase and since_random % cfg.freq_train_model == 0:
-            self.train_model()
         agent = self.random_agent if random_phase else self.mpc_agent
         action = agent.act(self.obs)
         next_obs, reward, terminated, truncated, _ = self.env.step(action)
@@ -145,6 +143,12 @@ class TrainingRun:
         bar.update(1)
         if terminated or truncated:
             self._end_episode(bar)
+        # Refit right after the step that completes the random trial, then every
+        # freq_train_model steps: the model the next action plans with, and the
+        # one the checkpoint at this step holds.
+        since_random = self.env_step - cfg.random_steps
+        if self.uses_model and since_random >= 0 and since_random % cfg.freq_train_model == 0:
+            self.train_model()
         if self.env_step % cfg.freq_model_checkpoint == 0 or self.env_step == cfg.num_steps:
             self.save_checkpoint()
         if not random_phase:
@@ -226,7 +230,7 @@ class TrainingRun:
 
     def save_checkpoint(self) -> None:
         """Model snapshot for analysis, then the full state for resume (both atomic)."""
-        if self.uses_model:
+        if self.uses_model and self.model_trainings > 0:
             atomic_torch_save(self.run_dir.model_checkpoint_path(self.env_step), self.model_state())
         state = {
             "version": CHECKPOINT_VERSION,

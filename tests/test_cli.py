@@ -1,0 +1,75 @@
+"""The command line: bad input fails with one line and creates nothing; runs land in their folders."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+TINY = ["--preset", "tiny", "--quiet"]
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["train", "cartpol"], "unknown task 'cartpol'"),
+        (["train", "cartpole", "--agent", "ppo"], "unknown agent 'ppo'"),
+        (["train", "cartpole", "planner.horizn=3"], "unknown key 'planner.horizn'"),
+        (["train", "cartpole", "planner.horizon"], "malformed override 'planner.horizon'"),
+        (["train", "cartpole", "--steps", "-5"], "train.num_steps: Input should be greater than or equal to 1"),
+        (["train", "cartpole", "--seed", "x"], "invalid int value: 'x'"),
+        (["train", "cartpole", "--device", "tpu"], "invalid choice: 'tpu'"),
+        (["train"], "missing TASK"),
+    ],
+)
+def test_bad_input_exits_nonzero_with_one_line_and_no_run_dir(cli, tmp_path, args, fragment):
+    out = tmp_path / "run"
+    result = cli(*args, "--out", str(out), cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert fragment in lines[0]
+    assert not out.exists() and not (tmp_path / "runs").exists()
+
+
+def test_misspelled_key_in_yaml_file(cli, tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text("train:\n  num_step: 10\n")
+    result = cli("train", "cartpole", "--config", str(path), cwd=tmp_path)
+    assert result.returncode == 2
+    assert "unknown key 'train.num_step'" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()
+
+
+def test_tasks_lists_tasks_and_presets(cli):
+    result = cli("tasks")
+    assert result.returncode == 0
+    assert "cartpole" in result.stdout and "thesis" in result.stdout and "tiny" in result.stdout
+
+
+def test_train_writes_the_run_directory_and_refuses_to_overwrite(cli, tmp_path):
+    result = cli("train", "cartpole", "--seed", "1", "--steps", "260", *TINY, "train.freq_model_checkpoint=100", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    run = tmp_path / "runs" / "cartpole" / "pets" / "seed_1"
+    for name in ("config.yaml", "results.csv", "model_train.csv", "status.json", "checkpoints/state.pt"):
+        assert (run / name).exists(), name
+    assert sorted(p.name for p in (run / "checkpoints").glob("model_*.pt")) == [
+        "model_00000200.pt", "model_00000260.pt"]
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    with open(run / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["env_step", "episode", "episode_reward", "episode_length", "wall_time"]
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert "num_steps: 260" in (run / "config.yaml").read_text()
+    # model trainings at 200 and 250 (every 50 steps after the 200-step random trial)
+    with open(run / "model_train.csv") as f:
+        assert [int(r["env_step"]) for r in csv.DictReader(f)] == [200, 250]
+
+    again = cli("train", "cartpole", "--seed", "1", "--steps", "260", *TINY, cwd=tmp_path)
+    assert again.returncode == 2 and "already holds a finished run" in again.stderr
+    assert "--overwrite" in again.stderr
+    resumed = cli("train", "--resume", str(run), cwd=tmp_path)
+    assert resumed.returncode == 0 and "already finished" in resumed.stdout
+    replaced = cli("train", "cartpole", "--seed", "1", "--steps", "210", *TINY, "--overwrite", cwd=tmp_path)
+    assert replaced.returncode == 0, replaced.stderr
+    assert "num_steps: 210" in (run / "config.yaml").read_text()

@@ -1,0 +1,84 @@
+"""Configuration: presets, overrides and validation errors naming the key."""
+
+from __future__ import annotations
+
+import pytest
+
+from mbexplore.config import ConfigError, load_config, task_presets
+from mbexplore.tasks import TASKS
+
+KNOWN = list(TASKS)
+
+
+def test_thesis_cartpole_preset_carries_the_spec_table():
+    cfg = load_config("cartpole", "pets", known_tasks=KNOWN)
+    assert (cfg.train.trial_length, cfg.train.num_steps, cfg.train.freq_train_model) == (200, 3000, 50)
+    assert (cfg.model_training.num_epochs, cfg.model_training.patience, cfg.model_training.batch_size) == (25, 25, 256)
+    assert cfg.model_training.lr == pytest.approx(7.5e-4) and cfg.model_training.weight_decay == pytest.approx(3e-5)
+    assert cfg.model_training.validation_ratio == 0
+    p = cfg.planner
+    assert (p.horizon, p.population_size, p.elite_ratio, p.num_iterations, p.alpha, p.num_particles) == (15, 350, 0.1, 5, 0.1, 20)
+    d = cfg.dynamics
+    assert (d.ensemble_size, d.num_elites, d.hidden_size, d.num_hidden_layers, d.propagation) == (5, 5, 200, 4, "random_model")
+    assert cfg.train.random_steps == 200 and cfg.train.freq_model_checkpoint == 200
+
+
+def test_overrides_are_typed_and_grouped():
+    cfg = load_config("cartpole", overrides=["planner.horizon=20", "dynamics.ensemble_size=7", "dynamics.num_elites=3",
+                                               "model_training.bootstrap=false", "train.freq_train_model=10"])
+    assert cfg.planner.horizon == 20 and cfg.dynamics.ensemble_size == 7 and cfg.dynamics.num_elites == 3
+    assert cfg.model_training.bootstrap is False and cfg.train.freq_train_model == 10
+
+
+def test_presets_are_listed():
+    assert task_presets("cartpole")[0] == "thesis"
+    assert "tiny" in task_presets("cartpole")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "fragment"),
+    [
+        ({"task": "cartpol"}, "unknown task 'cartpol' (allowed: cartpole"),
+        ({"agent": "sac"}, "unknown agent 'sac' (allowed: pets, explore-random"),
+        ({"overrides": ["planner.horizn=3"]}, "unknown key 'planner.horizn' (allowed here: optimizer, horizon"),
+        ({"overrides": ["planner.horizon=abc"]}, "planner.horizon: Input should be a valid integer"),
+        ({"overrides": ["planner.horizon=0"]}, "planner.horizon: Input should be greater than or equal to 1"),
+        ({"overrides": ["train.num_steps=-5"]}, "train.num_steps: Input should be greater than or equal to 1 (got -5)"),
+        ({"overrides": ["dynamics.propagation=ts2"]}, "dynamics.propagation: Input should be 'random_model', 'fixed_model' or 'expectation'"),
+        ({"overrides": ["horizon"]}, "malformed override 'horizon'"),
+        ({"overrides": ["dynamics.num_elites=9"]}, "num_elites (9) must be <= ensemble_size (5)"),
+        ({"agent": "explore-random", "overrides": ["dynamics.ensemble_size=1", "dynamics.num_elites=1"]},
+         "needs dynamics.ensemble_size >= 2"),
+        ({"preset": "huge"}, "unknown preset 'huge' for task 'cartpole' (allowed: thesis, tiny"),
+    ],
+)
+def test_bad_configuration_is_one_line_naming_the_problem(kwargs, fragment):
+    args = {"task": "cartpole", "agent": "pets", **kwargs}
+    with pytest.raises(ConfigError) as info:
+        load_config(args.pop("task"), args.pop("agent"), known_tasks=KNOWN, **args)
+    message = str(info.value)
+    assert fragment in message
+    assert "\n" not in message
+
+
+def test_yaml_file_with_misspelled_key(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text("planner:\n  population_size: 100\n  num_iteratons: 3\n")
+    with pytest.raises(ConfigError, match=r"unknown key 'planner.num_iteratons'"):
+        load_config("cartpole", config_file=path, known_tasks=KNOWN)
+
+
+def test_yaml_file_applies_before_overrides(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text("planner:\n  population_size: 100\n  horizon: 10\n")
+    cfg = load_config("cartpole", config_file=path, overrides=["planner.horizon=12"], known_tasks=KNOWN)
+    assert cfg.planner.population_size == 100 and cfg.planner.horizon == 12
+
+
+def test_resolved_config_round_trips_through_yaml(tmp_path):
+    from mbexplore.config import load_run_config
+
+    cfg = load_config("cartpole", "pets", overrides=["seed=3", "planner.horizon=9"])
+    path = tmp_path / "config.yaml"
+    path.write_text(cfg.to_yaml())
+    assert load_run_config(path) == cfg

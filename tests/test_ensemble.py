@@ -1,0 +1,166 @@
+"""Unit tests for the batched probabilistic ensemble (mbexplore.models.ensemble)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mbexplore.models.ensemble import EnsembleLinear, GaussianEnsemble
+
+
+def _ensemble(seed: int = 0, **kwargs) -> GaussianEnsemble:
+    params = dict(in_size=3, out_size=2, ensemble_size=4, hidden_size=16, num_hidden_layers=2)
+    params.update(kwargs)
+    return GaussianEnsemble(**params, generator=torch.Generator().manual_seed(seed))
+
+
+def _manual_forward(ens: GaussianEnsemble, x: torch.Tensor, member: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """One member's forward with plain matmuls: x (N, in) -> mean, logvar (N, out)."""
+    h = x
+    for layer in ens.hidden:
+        h = F.silu(h @ layer.weight[member] + layer.bias[member, 0])
+    out = h @ ens.head.weight[member] + ens.head.bias[member, 0]
+    mean, raw = out[:, : ens.out_size], out[:, ens.out_size :]
+    logvar = ens.max_logvar[0] - F.softplus(ens.max_logvar[0] - raw)
+    logvar = ens.min_logvar[0] + F.softplus(logvar - ens.min_logvar[0])
+    return mean, logvar
+
+
+def test_output_shapes():
+    """forward maps (B, N, in) to mean and logvar of shape (B, N, out)."""
+    ens = _ensemble()
+    x = torch.randn(4, 7, 3, generator=torch.Generator().manual_seed(1))
+    mean, logvar = ens(x)
+    assert mean.shape == (4, 7, 2)
+    assert logvar.shape == (4, 7, 2)
+    lin = EnsembleLinear(4, 3, 5, generator=torch.Generator().manual_seed(0))
+    assert lin(x).shape == (4, 7, 5)
+
+
+def test_batched_forward_matches_per_member_matmuls():
+    """The baddbmm forward equals each member computed separately with plain matmuls."""
+    ens = _ensemble()
+    # Non-zero biases, so a wrong bias broadcast would show.
+    with torch.no_grad():
+        for layer in [*ens.hidden, ens.head]:
+            layer.bias.normal_(generator=torch.Generator().manual_seed(5))
+    x = torch.randn(4, 9, 3, generator=torch.Generator().manual_seed(2))
+    mean, logvar = ens(x)
+    for b in range(4):
+        m_ref, lv_ref = _manual_forward(ens, x[b], b)
+        torch.testing.assert_close(mean[b], m_ref, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(logvar[b], lv_ref, atol=1e-5, rtol=1e-5)
+
+
+def test_members_subset_selects_the_right_members():
+    """forward(x, members=idx) gives the same outputs as those members in the full forward."""
+    ens = _ensemble()
+    x_one = torch.randn(1, 6, 3, generator=torch.Generator().manual_seed(3))
+    full_mean, full_logvar = ens(x_one.expand(4, -1, -1))
+    members = torch.tensor([3, 1])
+    sub_mean, sub_logvar = ens(x_one.expand(2, -1, -1), members=members)
+    assert sub_mean.shape == (2, 6, 2)
+    torch.testing.assert_close(sub_mean, full_mean[members])
+    torch.testing.assert_close(sub_logvar, full_logvar[members])
+    # The members really differ, so selecting the wrong one would be detected.
+    assert not torch.allclose(full_mean[3], full_mean[1])
+
+
+def test_gaussian_nll_decreases_on_toy_regression():
+    """Adam on the summed Gaussian NLL fits y = sin(x) + noise: the loss falls clearly."""
+    gen = torch.Generator().manual_seed(0)
+    ens = GaussianEnsemble(1, 1, ensemble_size=3, hidden_size=32, num_hidden_layers=2, generator=gen)
+    x = torch.rand(3, 256, 1, generator=gen) * 6 - 3
+    y = torch.sin(x) + 0.05 * torch.randn(x.shape, generator=gen)
+    opt = torch.optim.Adam([p for p in ens.parameters() if p.requires_grad], lr=5e-3)
+    with torch.no_grad():
+        initial = ens.gaussian_nll(x, y).item()
+    for _ in range(300):
+        loss = ens.gaussian_nll(x, y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        final = ens.gaussian_nll(x, y).item()
+        mean, _ = ens(x)
+    assert final < initial - 3.0  # summed over 3 members; a fitted model has negative NLL
+    assert final < 0
+    assert ((mean - torch.sin(x)) ** 2).mean().item() < 0.02
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e3, 1e5])
+def test_logvar_soft_clamped_within_bounds(scale):
+    """logvar stays within [min_logvar, max_logvar] for any input, also huge ones.
+
+    The PETS soft clamp ``min + softplus(max - softplus(max - raw) - min)`` can
+    overshoot ``max`` by at most ``log1p(exp(-(max - min)))`` (~2.8e-5 for the
+    defaults), which is the tolerance allowed above the upper bound.
+    """
+    ens = _ensemble(min_logvar=-10.0, max_logvar=0.5)
+    # Make the raw log-variance large in both directions.
+    with torch.no_grad():
+        ens.head.weight[..., 2:].mul_(50.0)
+    x = scale * torch.randn(4, 200, 3, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        _, logvar = ens(x)
+    assert torch.isfinite(logvar).all()
+    overshoot = math.log1p(math.exp(-(0.5 - (-10.0))))
+    assert logvar.min().item() >= -10.0
+    assert logvar.max().item() <= 0.5 + overshoot + 1e-6
+    if scale >= 1e3:
+        # Huge inputs really do push against both bounds.
+        assert logvar.min().item() < -9.9
+        assert logvar.max().item() > 0.4
+
+
+def test_learn_logvar_bounds_true_makes_bounds_trainable():
+    """learn_logvar_bounds=True: the bounds are trainable parameters and receive gradients."""
+    ens = _ensemble(learn_logvar_bounds=True)
+    assert ens.learn_logvar_bounds
+    assert ens.min_logvar.requires_grad and ens.max_logvar.requires_grad
+    trainable = {id(p) for p in ens.parameters() if p.requires_grad}
+    assert id(ens.min_logvar) in trainable and id(ens.max_logvar) in trainable
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 8, 3, generator=gen)
+    y = torch.randn(4, 8, 2, generator=gen)
+    ens.gaussian_nll(x, y).backward()
+    assert ens.min_logvar.grad is not None and ens.max_logvar.grad is not None
+    assert ens.max_logvar.grad.abs().sum() > 0
+
+
+def test_learn_logvar_bounds_false_freezes_bounds():
+    """learn_logvar_bounds=False: the bounds have requires_grad False and get no gradient."""
+    ens = _ensemble(learn_logvar_bounds=False, min_logvar=-7.0, max_logvar=0.25)
+    assert not ens.learn_logvar_bounds
+    assert not ens.min_logvar.requires_grad and not ens.max_logvar.requires_grad
+    assert torch.all(ens.min_logvar == -7.0) and torch.all(ens.max_logvar == 0.25)
+    gen = torch.Generator().manual_seed(0)
+    ens.gaussian_nll(torch.randn(4, 8, 3, generator=gen), torch.randn(4, 8, 2, generator=gen)).backward()
+    assert ens.min_logvar.grad is None and ens.max_logvar.grad is None
+    # Still saved with the model.
+    assert "min_logvar" in ens.state_dict() and "max_logvar" in ens.state_dict()
+
+
+def test_init_reproducible_from_generator_seed():
+    """The same generator seed gives identical weights; a different seed different ones."""
+    a, b, c = _ensemble(seed=11), _ensemble(seed=11), _ensemble(seed=12)
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    for key in sa:
+        assert torch.equal(sa[key], sb[key]), key
+    weight_keys = [k for k in sa if k.endswith("weight")]
+    assert weight_keys
+    for key in weight_keys:
+        assert not torch.equal(sa[key], sc[key]), key
+
+
+def test_init_is_truncated_normal_and_members_differ():
+    """Weights lie within the +-2 std truncation of std 1/(2 sqrt(in)) and differ across members."""
+    lin = EnsembleLinear(3, 64, 32, generator=torch.Generator().manual_seed(0))
+    std = 1.0 / (2.0 * math.sqrt(64))
+    assert lin.weight.abs().max().item() <= 2 * std + 1e-7
+    assert 0.5 * std < lin.weight.std().item() < 1.2 * std
+    assert torch.all(lin.bias == 0)
+    assert not torch.equal(lin.weight[0], lin.weight[1])

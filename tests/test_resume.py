@@ -1,0 +1,72 @@
+"""Exact resume after SIGKILL, and bit-identical determinism for a seed."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ARGS = ["train", "cartpole", "--preset", "tiny", "--quiet", "--steps", "450", "--seed", "2",
+        "train.freq_model_checkpoint=100", "device=cpu"]
+
+
+def _rows(run: Path) -> list[dict]:
+    with open(run / "results.csv") as f:
+        return [{k: v for k, v in row.items() if k != "wall_time"} for row in csv.DictReader(f)]
+
+
+def _model_rows(run: Path) -> list[dict]:
+    with open(run / "model_train.csv") as f:
+        return [{k: v for k, v in row.items() if k != "duration_s"} for row in csv.DictReader(f)]
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_gives_the_uninterrupted_results(cli, tmp_path):
+    reference = tmp_path / "reference"
+    done = cli(*ARGS, "--out", str(reference))
+    assert done.returncode == 0, done.stderr
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "mbexplore", *ARGS, "--out", str(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
+    deadline = time.time() + 300
+    status = {}
+    while time.time() < deadline:  # wait until a checkpoint past the random trial exists, then a bit more
+        try:
+            status = json.loads((killed / "status.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            status = {}
+        if status.get("env_step", 0) >= 300 or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    time.sleep(0.7)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert json.loads((killed / "status.json").read_text())["status"] == "running"
+
+    resumed = cli("train", "--resume", str(killed))
+    assert resumed.returncode == 0, resumed.stderr
+    assert _rows(killed) == _rows(reference)
+    assert _model_rows(killed) == _model_rows(reference)
+    assert json.loads((killed / "status.json").read_text())["status"] == "finished"
+
+
+@pytest.mark.slow
+def test_same_seed_same_results_bit_for_bit(cli, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        result = cli(*ARGS[:5], "--steps", "300", "--seed", "5", "--out", str(out))
+        assert result.returncode == 0, result.stderr
+    assert _rows(a) == _rows(b)
+    assert (a / "model_train.csv").exists() and _model_rows(a) == _model_rows(b)
+    other = tmp_path / "c"
+    assert cli(*ARGS[:5], "--steps", "300", "--seed", "6", "--out", str(other)).returncode == 0
+    assert _rows(other) != _rows(a)
