@@ -82,3 +82,20 @@ def test_resolved_config_round_trips_through_yaml(tmp_path):
     path = tmp_path / "config.yaml"
     path.write_text(cfg.to_yaml())
     assert load_run_config(path) == cfg
+
+
+def test_readme_lists_every_setting():
+    """The README's settings table names every key of the schema."""
+    from pathlib import Path
+
+    from pydantic import BaseModel
+
+    from mbexplore.config import ExperimentConfig
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    for section, field in ExperimentConfig.model_fields.items():
+        if isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel):
+            for key in field.annotation.model_fields:
+                assert f"`{section}.{key}`" in readme or f"{section}.{key}`" in readme, f"{section}.{key}"
+        else:
+            assert f"`{section}`" in readme, section

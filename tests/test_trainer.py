@@ -93,9 +93,9 @@ def test_elites_are_the_best_members():
     """After fit, model.elites holds the num_elites members with the lowest evaluation MSE, unique and sorted."""
     model = _model(ensemble_size=5, num_elites=3)
     obs, action, next_obs = _linear_data(n=200)
-    # Cripple two members so the ranking is unambiguous.
     trainer = EnsembleTrainer(model, lr=3e-3, batch_size=64, num_epochs=3, patience=100)
     trainer.fit(obs, action, next_obs, np.random.default_rng(1))
+    # Cripple two members so the ranking is unambiguous, then refit with a negligible learning rate.
     with torch.no_grad():
         for m in (0, 3):
             model.ensemble.head.bias[m, 0, :OBS] += 5.0

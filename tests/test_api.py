@@ -1,0 +1,61 @@
+"""The Python API on a user's own gymnasium env with the user's own reward and termination."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import mbexplore
+
+
+class PointGoalEnv(gym.Env):
+    """A point in the plane moved by its action; the goal is the origin."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-1, 1, size=2).astype(np.float32)
+        return self.pos.copy(), {}
+
+    def step(self, action):
+        self.pos = (self.pos + 0.1 * np.clip(action, -1, 1)).astype(np.float32)
+        return self.pos.copy(), float(-np.linalg.norm(self.pos)), False, False, {}
+
+
+def point_reward(action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    return -next_obs.norm(dim=-1, keepdim=True)
+
+
+@pytest.mark.slow
+def test_train_a_users_own_env_from_python(tmp_path):
+    # The README's Python API example, as a user writes it.
+    task = mbexplore.Task(
+        name="point-goal",
+        make_env=lambda: gym.wrappers.TimeLimit(PointGoalEnv(), max_episode_steps=40),
+        reward_fn=point_reward,
+        termination_fn=mbexplore.no_termination,
+        obs_dim=2,
+        action_dim=2,
+    )
+    config = mbexplore.ExperimentConfig(
+        task="point-goal", device="cpu",
+        train={"num_steps": 240, "trial_length": 40, "freq_train_model": 40, "freq_model_checkpoint": 120},
+        dynamics={"hidden_size": 32, "num_hidden_layers": 2},
+        planner={"horizon": 8, "population_size": 50, "num_iterations": 3, "num_particles": 5},
+    )
+    summary = mbexplore.train(config, task=task, run_dir=tmp_path / "run", progress=False)
+
+    assert summary.env_steps == 240 and summary.episodes == 6
+    import csv
+
+    with open(tmp_path / "run" / "results.csv") as f:
+        returns = [float(r["episode_reward"]) for r in csv.DictReader(f)]
+    random_return, planned = returns[0], returns[-3:]
+    # Random actions wander (about -30 over 40 steps); planning drives the point to the goal.
+    assert np.mean(planned) > random_return + 10, returns
+    assert min(planned) > -20, returns
