@@ -51,14 +51,16 @@ def test_train_writes_the_run_directory_and_refuses_to_overwrite(cli, tmp_path):
     result = cli("train", "cartpole", "--seed", "1", "--steps", "260", *TINY, "train.freq_model_checkpoint=100", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     run = tmp_path / "runs" / "cartpole" / "pets" / "seed_1"
-    for name in ("config.yaml", "results.csv", "model_train.csv", "status.json", "checkpoints/state.pt"):
+    for name in ("config.yaml", "results.csv", "model_train.csv", "uncertainty.csv", "status.json", "checkpoints/state.pt"):
         assert (run / name).exists(), name
     assert sorted(p.name for p in (run / "checkpoints").glob("model_*.pt")) == [
         "model_00000200.pt", "model_00000260.pt"]
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
     with open(run / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["env_step", "episode", "episode_reward", "episode_length", "wall_time"]
+    assert list(rows[0]) == ["env_step", "episode", "episode_reward", "episode_length", "wall_time",
+                             "epsilon", "model_uncertainty", "uncertainty_env_steps", "total_env_steps"]
+    assert all(float(r["epsilon"]) == 0.0 and r["total_env_steps"] == r["env_step"] for r in rows)  # PETS
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
     assert "num_steps: 260" in (run / "config.yaml").read_text()
     # model trainings at 200 and 250 (every 50 steps after the 200-step random trial)

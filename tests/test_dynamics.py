@@ -76,7 +76,7 @@ def test_target_all_delta_by_default():
 
 def test_unknown_propagation_raises():
     """An unknown propagation name is rejected."""
-    ens = GaussianEnsemble(OBS + ACT, OBS, ensemble_size=2, hidden_size=8, num_hidden_layers=1)
+    ens = GaussianEnsemble(OBS + ACT, OBS, ensemble_size=2, hidden_size=8, num_hidden_layers=1, generator=_gen(0))
     with pytest.raises(ValueError):
         DynamicsModel(ens, OBS, ACT, identity_obs, propagation="bogus")
 
@@ -121,19 +121,15 @@ def test_random_model_dealing_with_padding_covers_every_particle():
             assert members[particle] == slot // group
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="draw_assignment pads N up to ceil(N/E)*E slots and deals the padding randomly, so with N "
-    "not divisible by E a member may get 0 particles while others get ceil(N/E) (spread up to "
-    "ceil(N/E) - 0 instead of floor/ceil).",
-)
 def test_random_model_dealing_is_floor_ceil_balanced_when_not_divisible():
     """N=7, E=5: each elite should get floor(N/E) or ceil(N/E) particles (1 or 2) in every dealing."""
     model = _model(ensemble_size=5)
     gen = _gen(0)
-    for _ in range(100):
-        counts = _counts(model, model.member_of_particle(model.draw_assignment(7, gen), 7))
-        assert counts.min() >= 7 // 5 and counts.max() <= math.ceil(7 / 5), counts.tolist()
+    for n in (7, 13, 24):
+        for _ in range(30):
+            counts = _counts(model, model.member_of_particle(model.draw_assignment(n, gen), n))
+            assert counts.sum() == n
+            assert counts.min() >= n // 5 and counts.max() <= math.ceil(n / 5), counts.tolist()
 
 
 def test_random_model_dealing_changes_between_draws():

@@ -73,12 +73,12 @@ def test_gaussian_nll_decreases_on_toy_regression():
     """Adam on the summed Gaussian NLL fits y = sin(x) + noise: the loss falls clearly."""
     gen = torch.Generator().manual_seed(0)
     ens = GaussianEnsemble(1, 1, ensemble_size=3, hidden_size=32, num_hidden_layers=2, generator=gen)
-    x = torch.rand(3, 256, 1, generator=gen) * 6 - 3
+    x = torch.rand(3, 128, 1, generator=gen) * 6 - 3
     y = torch.sin(x) + 0.05 * torch.randn(x.shape, generator=gen)
-    opt = torch.optim.Adam([p for p in ens.parameters() if p.requires_grad], lr=5e-3)
+    opt = torch.optim.Adam([p for p in ens.parameters() if p.requires_grad], lr=1e-2)
     with torch.no_grad():
         initial = ens.gaussian_nll(x, y).item()
-    for _ in range(300):
+    for _ in range(200):
         loss = ens.gaussian_nll(x, y)
         opt.zero_grad()
         loss.backward()

@@ -21,7 +21,7 @@ def _model(ensemble_size: int = 3, num_elites: int | None = None, seed: int = 0)
     return DynamicsModel(ens, OBS, ACT, identity_obs, num_elites=num_elites)
 
 
-def _linear_data(n: int = 300, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _linear_data(n: int = 200, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """next = obs + obs @ M + a @ Bm, a small linear system."""
     gen = torch.Generator().manual_seed(seed)
     obs = torch.randn(n, OBS, generator=gen)

@@ -65,7 +65,7 @@ class _ActionDrivenModel(DynamicsModel):
 
 
 def _action_driven_model() -> _ActionDrivenModel:
-    ens = GaussianEnsemble(OBS + ACT, OBS, ensemble_size=2, hidden_size=4, num_hidden_layers=1)
+    ens = GaussianEnsemble(OBS + ACT, OBS, ensemble_size=2, hidden_size=4, num_hidden_layers=1, generator=_gen(0))
     return _ActionDrivenModel(ens, OBS, ACT, identity_obs, propagation="random_model")
 
 

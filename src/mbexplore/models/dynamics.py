@@ -71,6 +71,12 @@ class DynamicsModel(nn.Module):
         # The copy is not a submodule, so it is neither trained nor checkpointed.
         self.planning_dtype = torch.float32
         self._planning_copy: list[GaussianEnsemble] = []
+        # Per-dim std of the training targets (set by the trainer). With
+        # `normalize_disagreement` the eq. 3.1 variance is taken over targets
+        # divided by it, so no single large-scale dim dominates; the thesis
+        # used raw deltas (False).
+        self.register_buffer("target_scale", torch.ones(obs_dim))
+        self.normalize_disagreement = False
 
     def set_planning_dtype(self, dtype: torch.dtype) -> None:
         """Plan in ``dtype`` (torch.float32 or torch.bfloat16 / float16)."""
@@ -139,9 +145,24 @@ class DynamicsModel(nn.Module):
         return self._plan_forward(x) if planning else self.ensemble(x)
 
     def draw_assignment(self, num_particles: int, generator: torch.Generator) -> torch.Tensor:
-        """A balanced random dealing of ``num_particles`` particles to the elites (padded perm)."""
-        group = math.ceil(num_particles / self.num_elites)
-        return torch.randperm(group * self.num_elites, generator=generator, device=generator.device)
+        """A balanced random dealing of ``num_particles`` particles to the elites (padded perm).
+
+        When ``num_particles`` is not a multiple of the elites, the padding slots
+        take the last place of the last groups, so every member gets
+        ``floor`` or ``ceil`` of the share.
+        """
+        n_members = self.num_elites
+        group = math.ceil(num_particles / n_members)
+        padded = group * n_members
+        perm = torch.randperm(num_particles, generator=generator, device=generator.device)
+        if padded == num_particles:
+            return perm
+        is_pad = torch.zeros(padded, dtype=torch.bool, device=perm.device)
+        is_pad[torch.arange(n_members - (padded - num_particles), n_members, device=perm.device) * group + group - 1] = True
+        dealing = torch.empty(padded, dtype=perm.dtype, device=perm.device)
+        dealing[~is_pad] = perm
+        dealing[is_pad] = torch.arange(num_particles, padded, device=perm.device)
+        return dealing
 
     def member_of_particle(self, assignment: torch.Tensor, num_particles: int) -> torch.Tensor:
         """Which member (index into all B) steps each particle under ``assignment``: (N,)."""
@@ -177,7 +198,7 @@ class DynamicsModel(nn.Module):
         if self.propagation == "expectation":
             mean, _ = self.predict_all_members(obs, action, planning=True)
             prediction = mean[self.elites].mean(dim=0)
-            disagreement = _member_variance(mean) if with_disagreement else None
+            disagreement = self.disagreement_of(mean) if with_disagreement else None
             return self.to_next_obs(obs, prediction), disagreement
 
         if assignment is None:
@@ -188,7 +209,7 @@ class DynamicsModel(nn.Module):
             member = self.member_of_particle(assignment, n).view(1, n, 1).expand(1, n, self.obs_dim)
             mean = mean_all.gather(0, member).squeeze(0)
             logvar = logvar_all.gather(0, member).squeeze(0)
-            disagreement = _member_variance(mean_all)
+            disagreement = self.disagreement_of(mean_all)
         else:
             x = self.model_input(obs, action)
             padded = assignment.numel()
@@ -206,9 +227,21 @@ class DynamicsModel(nn.Module):
         return self.to_next_obs(obs, prediction), disagreement
 
 
-def _member_variance(mean: torch.Tensor) -> torch.Tensor:
-    """Eq. 3.1: unbiased variance across members of the predicted means, averaged over dims.
+    def disagreement_of(self, member_means: torch.Tensor) -> torch.Tensor:
+        """Eq. 3.1: unbiased variance across members of the predicted means, averaged over dims.
 
-    mean: (B, N, O) -> (N,).
-    """
-    return mean.var(dim=0, unbiased=True).mean(dim=-1)
+        member_means: (B, N, O) -> (N,). Scaled per dim by ``target_scale`` when
+        ``normalize_disagreement`` is set.
+        """
+        if self.normalize_disagreement:
+            member_means = member_means / self.target_scale
+        return member_means.var(dim=0, unbiased=True).mean(dim=-1)
+
+    @torch.no_grad()
+    def disagreement(self, obs: torch.Tensor, action: torch.Tensor, chunk: int = 16384) -> torch.Tensor:
+        """Eq. 3.1 for each transition of a dataset, in full precision: (N, O), (N, A) -> (N,)."""
+        parts = [
+            self.disagreement_of(self.predict_all_members(obs[i : i + chunk], action[i : i + chunk])[0])
+            for i in range(0, obs.shape[0], chunk)
+        ]
+        return torch.cat(parts) if parts else obs.new_zeros(0)

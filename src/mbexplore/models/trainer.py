@@ -84,6 +84,8 @@ class EnsembleTrainer:
         model.normalizer.fit(model.raw_input(obs, action))
         x = model.model_input(obs, action)
         y = model.target(obs, next_obs)
+        scale = y.std(dim=0, unbiased=False) if y.shape[0] > 1 else torch.ones_like(y[0])
+        model.target_scale.copy_(torch.where(scale > 1e-12, scale, torch.ones_like(scale)))
 
         n = x.shape[0]
         order = rng.permutation(n)

@@ -61,7 +61,7 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
     run = TrainingRun(config, directory, task)
     if not run.load_checkpoint():
         # Killed before its first checkpoint: start over, keeping nothing half-done.
-        for log in (run.results, run.model_log):
+        for log in (run.results, run.model_log, run.uncertainty_log):
             log.path.unlink(missing_ok=True)
     write_config(directory, config)
     directory.write_status("running", env_step=run.env_step, episodes=run.episode)

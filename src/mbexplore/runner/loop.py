@@ -24,11 +24,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mbexplore.config import ExperimentConfig
+from mbexplore.config import EXPLORATION_AGENTS, ExperimentConfig
 from mbexplore.data import ReplayBuffer
+from mbexplore.exploration import EpsilonSchedule, ExplorationObjective, UncertaintySampling
 from mbexplore.planning import RandomAgent
 from mbexplore.runner.build import build_model, build_model_trainer, build_mpc_agent, resolve_device, seeded_generator
-from mbexplore.runner.run_dir import MODEL_TRAIN_COLUMNS, RESULTS_COLUMNS, RunDirectory, atomic_torch_save, atomic_write_text
+from mbexplore.runner.run_dir import (
+    MODEL_TRAIN_COLUMNS,
+    RESULTS_COLUMNS,
+    UNCERTAINTY_COLUMNS,
+    RunDirectory,
+    atomic_torch_save,
+    atomic_write_text,
+)
 from mbexplore.tasks import Task, get_task
 
 CHECKPOINT_VERSION = 1
@@ -62,7 +70,7 @@ class TrainingRun:
         self.run_dir = run_dir
         self.task = task or get_task(config.task, config.train.trial_length)
         self.device = resolve_device(config.device)
-        streams = np.random.SeedSequence(config.seed).spawn(5)
+        streams = np.random.SeedSequence(config.seed).spawn(7)
         model_init = seeded_generator(streams[0], torch.device("cpu"))
         self.plan_generator = seeded_generator(streams[1], self.device)
         self.train_rng = np.random.default_rng(streams[2])
@@ -74,13 +82,41 @@ class TrainingRun:
         high = np.asarray(self.env.action_space.high, dtype=np.float32)
         self.model = build_model(config, self.task, self.device, model_init)
         self.model_trainer = build_model_trainer(config, self.model)
-        self.mpc_agent = build_mpc_agent(config, self.task, self.model, low, high, self.plan_generator)
+        self.model.normalize_disagreement = config.exploration.normalize_variance
+        self.explores = config.agent in EXPLORATION_AGENTS
+        ex = config.exploration
+        self.objective = ExplorationObjective(ex.uncertainty_map, ex.reward_map) if self.explores else None
+        self.mpc_agent = build_mpc_agent(
+            config, self.task, self.model, low, high, self.plan_generator, step_objective=self.objective
+        )
         self.random_agent = RandomAgent(low, high, self.action_rng)
+        if self.explores:
+            # D_unc comes from its own copy of the environment (thesis 3.2.3), acted
+            # on by pi_u: uniform random, or MPC on the task reward alone.
+            self.unc_env = self.task.make_env()
+            self.unc_env_seed = int(streams[5].generate_state(1)[0])
+            self.unc_rng = np.random.default_rng(streams[6])
+            if config.agent == "explore-random":
+                self.unc_agent = RandomAgent(low, high, self.unc_rng)
+            else:
+                self.unc_agent = build_mpc_agent(config, self.task, self.model, low, high, self.plan_generator)
+            self.epsilon_schedule = EpsilonSchedule(smoothing=ex.epsilon_smoothing)
+            self.sampling = UncertaintySampling(
+                frequency=ex.uncertainty_sample_freq or config.train.trial_length,
+                adaptive=ex.adaptive_uncertainty_freq,
+                trial_length=config.train.trial_length,
+                num_steps=config.train.num_steps,
+            )
+        self.unc_env_seeded = False
+        self.d_unc: dict[str, np.ndarray] | None = None
+        self.uncertainty_env_steps = 0
+        self.model_uncertainty = float("nan")
         capacity = config.train.num_steps
         self.buffer = ReplayBuffer(capacity, self.task.obs_dim, self.task.action_dim)
 
         self.results = run_dir.csv_log("results.csv", RESULTS_COLUMNS)
         self.model_log = run_dir.csv_log("model_train.csv", MODEL_TRAIN_COLUMNS)
+        self.uncertainty_log = run_dir.csv_log("uncertainty.csv", UNCERTAINTY_COLUMNS)
         # Loop state (all of it goes into the checkpoint).
         self.env_step = 0
         self.episode = 0
@@ -108,8 +144,8 @@ class TrainingRun:
     def run(self, progress: bool = True) -> RunSummary:
         """Train until ``train.num_steps`` environment steps; returns the summary."""
         cfg = self.config.train
-        self.results.ensure()
-        self.model_log.ensure()
+        for log in (self.results, self.model_log, self.uncertainty_log):
+            log.ensure()
         bar = _progress_bar(cfg.num_steps, self.env_step, progress, self.config)
         try:
             while self.env_step < cfg.num_steps:
@@ -162,6 +198,10 @@ class TrainingRun:
             "episode_reward": self.episode_reward,
             "episode_length": self.episode_length,
             "wall_time": round(self.wall_time(), 3),
+            "epsilon": self.epsilon,
+            "model_uncertainty": self.model_uncertainty,
+            "uncertainty_env_steps": self.uncertainty_env_steps,
+            "total_env_steps": self.env_step + self.uncertainty_env_steps,
         }
         self.results.append(row)
         self.returns.append(self.episode_reward)
@@ -192,10 +232,75 @@ class TrainingRun:
         )
         self.tensorboard.add_scalar("model/train_loss", fit.train_loss, self.env_step)
         self.tensorboard.add_scalar("model/val_score", fit.val_score, self.env_step)
+        self.update_uncertainty()
+
+    @property
+    def epsilon(self) -> float:
+        return self.objective.epsilon if self.objective is not None else 0.0
+
+    def _mean_disagreement(self, obs: np.ndarray, action: np.ndarray) -> float:
+        """Eq. 3.4: the mean eq. 3.1 disagreement over a dataset."""
+        if len(obs) == 0:
+            return float("nan")
+        as_tensor = lambda a: torch.as_tensor(a, device=self.device)  # noqa: E731
+        return float(self.model.disagreement(as_tensor(obs), as_tensor(action)).double().mean())
+
+    def update_uncertainty(self) -> None:
+        """After a training: refresh D_unc when due, evaluate eq. 3.4, update eps (eq. 3.2)."""
+        data = self.buffer.arrays()
+        last = slice(-self.config.train.trial_length, None)
+        full = self._mean_disagreement(data["obs"], data["action"])
+        trial = self._mean_disagreement(data["obs"][last], data["action"][last])
+        refreshed = False
+        if self.explores:
+            if self.sampling.due(self.env_step):
+                self.collect_uncertainty_data()
+                refreshed = True
+            self.model_uncertainty = self._mean_disagreement(self.d_unc["obs"], self.d_unc["action"])
+            self.objective.epsilon = self.epsilon_schedule.update(self.model_uncertainty)
+            if refreshed:
+                self.sampling.collected(self.env_step, self.objective.epsilon)
+        self.uncertainty_log.append(
+            {
+                "env_step": self.env_step,
+                "epsilon": self.epsilon,
+                "model_uncertainty": self.model_uncertainty,
+                "uncertainty_full": full,
+                "uncertainty_trial": trial,
+                "sigma_max": self.epsilon_schedule.sigma_max if self.explores else float("nan"),
+                "d_unc_refreshed": int(refreshed),
+                "d_unc_size": 0 if self.d_unc is None else len(self.d_unc["obs"]),
+                "uncertainty_sample_freq": self.sampling.frequency if self.explores else 0,
+            }
+        )
+        tb = self.tensorboard
+        tb.add_scalar("uncertainty/full", full, self.env_step)
+        tb.add_scalar("uncertainty/trial", trial, self.env_step)
+        if self.explores:
+            tb.add_scalar("uncertainty/d_unc", self.model_uncertainty, self.env_step)
+            tb.add_scalar("exploration/epsilon", self.epsilon, self.env_step)
+
+    def collect_uncertainty_data(self) -> None:
+        """Fill D_unc with ``num_uncertainty_trajectories`` episodes of pi_u on the second env."""
+        observations, actions = [], []
+        for _ in range(self.config.exploration.num_uncertainty_trajectories):
+            obs, _ = self.unc_env.reset(seed=None if self.unc_env_seeded else self.unc_env_seed)
+            self.unc_env_seeded = True
+            self.unc_agent.reset()
+            done = False
+            while not done:
+                action = self.unc_agent.act(obs)
+                observations.append(obs)
+                actions.append(action)
+                obs, _, terminated, truncated, _ = self.unc_env.step(action)
+                self.uncertainty_env_steps += 1
+                done = terminated or truncated
+        self.d_unc = {"obs": np.stack(observations), "action": np.stack(actions)}
 
     def _postfix(self, planning_time: float) -> str:
         last = f"{self.returns[-1]:.1f}" if self.returns else "-"
-        return f"plan {planning_time * 1000:.0f} ms/step, last return {last}"
+        eps = f", eps {self.epsilon:.2f}" if self.explores else ""
+        return f"plan {planning_time * 1000:.0f} ms/step, last return {last}{eps}"
 
     @property
     def tensorboard(self):
@@ -251,12 +356,44 @@ class TrainingRun:
             "agent": self.mpc_agent.state_dict(),
             "elapsed": self.wall_time(),
             "returns": list(self.returns),
+            "exploration": self._exploration_state(),
             "best_return": self.best_return,
             "first_best_step": self.first_best_step,
         }
         atomic_torch_save(self.run_dir.state_path, state)
         self.tensorboard.flush()
         self.run_dir.write_status("running", env_step=self.env_step, episodes=self.episode)
+
+    def _exploration_state(self) -> dict:
+        state = {
+            "uncertainty_env_steps": self.uncertainty_env_steps,
+            "model_uncertainty": self.model_uncertainty,
+            "d_unc": self.d_unc,
+            "unc_env_seeded": self.unc_env_seeded,
+        }
+        if self.explores:
+            state.update(
+                epsilon=self.objective.epsilon,
+                schedule=self.epsilon_schedule.state_dict(),
+                sampling=self.sampling.state_dict(),
+                unc_env=self.task.save_env_state(self.unc_env),
+                unc_rng=self.unc_rng.bit_generator.state,
+                unc_agent=self.unc_agent.state_dict(),
+            )
+        return state
+
+    def _load_exploration_state(self, state: dict) -> None:
+        self.uncertainty_env_steps = state["uncertainty_env_steps"]
+        self.model_uncertainty = state["model_uncertainty"]
+        self.d_unc = state["d_unc"]
+        self.unc_env_seeded = state["unc_env_seeded"]
+        if self.explores:
+            self.objective.epsilon = state["epsilon"]
+            self.epsilon_schedule.load_state_dict(state["schedule"])
+            self.sampling.load_state_dict(state["sampling"])
+            self.unc_env = self.task.load_env_state(self.unc_env, state["unc_env"])
+            self.unc_rng.bit_generator.state = state["unc_rng"]
+            self.unc_agent.load_state_dict(state["unc_agent"])
 
     def load_checkpoint(self) -> bool:
         """Restore the latest full state; False when the run has none yet."""
@@ -277,11 +414,13 @@ class TrainingRun:
         for key in ("env_step", "episode", "model_trainings", "env_seeded", "obs", "episode_reward",
                     "episode_length", "returns", "best_return", "first_best_step"):
             setattr(self, key, state[key])
+        self._load_exploration_state(state["exploration"])
         self.elapsed_before = state["elapsed"]
         self._start = time.perf_counter()
         # Rows logged after this checkpoint will be produced again.
         self.results.truncate(self.episode)
         self.model_log.truncate(self.model_trainings)
+        self.uncertainty_log.truncate(self.model_trainings)
         return True
 
 

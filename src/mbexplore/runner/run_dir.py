@@ -6,6 +6,7 @@ Layout of ``runs/<task>/<agent>/seed_<n>/``::
     status.json            {"status": "running" | "finished", "env_step": ...}
     results.csv            one row per finished training episode
     model_train.csv        one row per model training
+    uncertainty.csv        one row per model training: eps and the eq. 3.4 uncertainties
     tensorboard/           TensorBoard event files
     checkpoints/
         state.pt           the latest full training state (everything a resume needs)
@@ -32,7 +33,14 @@ from typing import Any
 
 import torch
 
-RESULTS_COLUMNS = ("env_step", "episode", "episode_reward", "episode_length", "wall_time")
+RESULTS_COLUMNS = (
+    "env_step", "episode", "episode_reward", "episode_length", "wall_time",
+    "epsilon", "model_uncertainty", "uncertainty_env_steps", "total_env_steps",
+)
+UNCERTAINTY_COLUMNS = (
+    "env_step", "epsilon", "model_uncertainty", "uncertainty_full", "uncertainty_trial",
+    "sigma_max", "d_unc_refreshed", "d_unc_size", "uncertainty_sample_freq",
+)
 MODEL_TRAIN_COLUMNS = ("env_step", "epochs", "train_loss", "val_score", "num_train", "num_val", "duration_s")
 
 

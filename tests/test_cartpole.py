@@ -1,0 +1,118 @@
+"""Unit tests for the continuous cart-pole task (mbexplore.tasks.cartpole)."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.utils.env_checker import check_env
+
+import mbexplore.tasks  # noqa: F401  (registers the gymnasium id)
+from mbexplore.tasks import get_task
+from mbexplore.tasks.cartpole import (
+    THETA_THRESHOLD,
+    X_THRESHOLD,
+    ContinuousCartPoleEnv,
+    cartpole_reward,
+    cartpole_task,
+    cartpole_termination,
+    make_cartpole_env,
+)
+
+
+def test_env_passes_gymnasium_checker():
+    """The raw environment and the TimeLimit-wrapped one pass gymnasium's env_checker."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the checker warns about e.g. missing render modes
+        check_env(ContinuousCartPoleEnv(), skip_render_check=True)
+        env = make_cartpole_env(50)
+        check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_planning_reward_and_termination_match_env():
+    """On ~200 random real steps (with resets), cartpole_reward/termination on (action, next_obs)
+    equal the environment's reward and terminated exactly."""
+    env = make_cartpole_env(200)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    actions, next_obs, rewards, terminateds = [], [], [], []
+    episode = 0
+    for _ in range(200):
+        action = rng.uniform(-1.0, 1.0, size=(1,)).astype(np.float32)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        assert obs.dtype == np.float32 and obs.shape == (4,)
+        actions.append(action)
+        next_obs.append(obs)
+        rewards.append(reward)
+        terminateds.append(terminated)
+        if terminated or truncated:
+            episode += 1
+            obs, _ = env.reset(seed=episode)
+    a = torch.as_tensor(np.stack(actions))
+    s = torch.as_tensor(np.stack(next_obs))
+    r = cartpole_reward(a, s)
+    d = cartpole_termination(a, s)
+    assert r.shape == (200, 1) and d.shape == (200, 1) and d.dtype == torch.bool
+    assert sum(terminateds) >= 3, "random actions should end several episodes"
+    np.testing.assert_array_equal(d.squeeze(-1).numpy(), np.array(terminateds))
+    np.testing.assert_array_equal(r.squeeze(-1).numpy(), np.array(rewards, dtype=np.float32))
+
+
+def test_termination_thresholds():
+    """Termination exactly beyond |x| > 2.4 or |theta| > 12 deg, not at the thresholds."""
+    s = torch.tensor([
+        [0.0, 0.0, 0.0, 0.0],
+        [X_THRESHOLD, 0.0, THETA_THRESHOLD, 0.0],
+        [X_THRESHOLD + 1e-3, 0.0, 0.0, 0.0],
+        [-X_THRESHOLD - 1e-3, 0.0, 0.0, 0.0],
+        [0.0, 5.0, THETA_THRESHOLD + 1e-3, 0.0],
+        [0.0, 0.0, -THETA_THRESHOLD - 1e-3, 9.0],
+    ])
+    a = torch.zeros(6, 1)
+    assert cartpole_termination(a, s).squeeze(-1).tolist() == [False, False, True, True, True, True]
+    assert cartpole_reward(a, s).squeeze(-1).tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+
+
+def test_time_limit_truncates_at_trial_length():
+    """With near-upright starts and zero force, the TimeLimit ends the episode at the trial length with
+    truncated=True, terminated=False."""
+    for env in (make_cartpole_env(10), cartpole_task(trial_length=10).make_env(), get_task("cartpole", 10).make_env()):
+        env.reset(seed=3)
+        for t in range(1, 11):
+            _, _, terminated, truncated, _ = env.step(np.zeros(1, dtype=np.float32))
+            assert not terminated
+            assert truncated == (t == 10), t
+
+
+def test_registered_with_gymnasium():
+    """'mbexplore/ContinuousCartPole-v0' is registered; gym.make builds a working 200-step env."""
+    assert "mbexplore/ContinuousCartPole-v0" in gym.registry
+    env = gym.make("mbexplore/ContinuousCartPole-v0")
+    assert isinstance(env.unwrapped, ContinuousCartPoleEnv)
+    assert env.spec.max_episode_steps == 200
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    obs, reward, terminated, truncated, _ = env.step(np.array([0.3], dtype=np.float32))
+    assert obs.shape == (4,) and reward == 1.0 and not terminated and not truncated
+    env.close()
+
+
+def test_reset_seeding_reproducible():
+    """reset(seed) gives the same start state; starts lie in [-0.05, 0.05]."""
+    a, _ = make_cartpole_env().reset(seed=7)
+    b, _ = make_cartpole_env().reset(seed=7)
+    c, _ = make_cartpole_env().reset(seed=8)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert np.all(np.abs(a) <= 0.05)
+
+
+def test_task_metadata():
+    """The task's sizes match the environment's spaces."""
+    task = cartpole_task(200)
+    env = task.make_env()
+    assert task.obs_dim == env.observation_space.shape[0] == 4
+    assert task.action_dim == env.action_space.shape[0] == 1
+    assert task.model_input_obs_dim == 4
