@@ -141,20 +141,27 @@ class TrainingRun:
     def wall_time(self) -> float:
         return self.elapsed_before + time.perf_counter() - self._start
 
-    def run(self, progress: bool = True) -> RunSummary:
-        """Train until ``train.num_steps`` environment steps; returns the summary."""
+    def run(self, progress: bool = True, until: int | None = None) -> RunSummary:
+        """Train until ``train.num_steps`` environment steps; returns the summary.
+
+        ``until`` stops earlier, after that many steps (the run stays resumable,
+        and is finished only when it reaches ``train.num_steps``).
+        """
         cfg = self.config.train
+        stop = cfg.num_steps if until is None else min(until, cfg.num_steps)
         for log in (self.results, self.model_log, self.uncertainty_log):
             log.ensure()
         bar = _progress_bar(cfg.num_steps, self.env_step, progress, self.config)
         try:
-            while self.env_step < cfg.num_steps:
+            while self.env_step < stop:
                 self._one_step(bar)
         finally:
             bar.close()
             if self._tb is not None:
                 self._tb.close()
-        self.run_dir.write_status("finished", env_step=self.env_step, episodes=self.episode)
+                self._tb = None
+        if self.env_step >= cfg.num_steps:
+            self.run_dir.write_status("finished", env_step=self.env_step, episodes=self.episode)
         return self.summary()
 
     def _one_step(self, bar) -> None:

@@ -1,0 +1,231 @@
+"""The exploration agent (thesis Alg. 3.1): eq. 3.1-3.4, the eps law, the D_unc schedule."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from mbexplore.config import load_config
+from mbexplore.exploration import EpsilonSchedule, ExplorationObjective, UncertaintySampling, adaptive_frequency
+from mbexplore.models.dynamics import DynamicsModel
+from mbexplore.models.ensemble import GaussianEnsemble
+from mbexplore.planning import CEMOptimizer, MPCAgent, TrajectorySampler
+from mbexplore.runner.loop import TrainingRun
+from mbexplore.runner.run_dir import RunDirectory
+from mbexplore.tasks.base import identity_obs, no_termination
+
+
+class LinearEnsemble(nn.Module):
+    """A hand-set ensemble: member b predicts ``W_b [s, a]`` with a tiny fixed variance."""
+
+    def __init__(self, weights: torch.Tensor, logvar: float = -20.0):
+        super().__init__()
+        self.weights = weights  # (B, in, out)
+        self.in_size, self.ensemble_size, self.out_size = weights.shape[1], weights.shape[0], weights.shape[2]
+        self.logvar = logvar
+
+    def forward(self, x, members=None):
+        w = self.weights if members is None else self.weights[members]
+        mean = torch.bmm(x, w)
+        return mean, torch.full_like(mean, self.logvar)
+
+
+def test_disagreement_equals_hand_computation():
+    """Eq. 3.1 on a fixed 3-member linear ensemble, computed by hand."""
+    weights = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]],
+                            [[2.0, 0.0], [0.0, 1.0], [0.0, 0.0]],
+                            [[0.0, 0.0], [0.0, 3.0], [0.0, 0.0]]])  # (B=3, in=2+1, out=2)
+    model = DynamicsModel(LinearEnsemble(weights), obs_dim=2, action_dim=1, obs_to_model_input=identity_obs)
+    obs = torch.tensor([[1.0, 1.0], [2.0, -1.0]])
+    action = torch.zeros(2, 1)
+    # point 1: member predictions (1,1), (2,1), (0,3): dim0 values 1,2,0 -> var 1; dim1 1,1,3 -> var 4/3
+    # point 2: (2,-1), (4,-1), (0,-3): dim0 var 4; dim1 var 4/3
+    expected = torch.tensor([(1 + 4 / 3) / 2, (4 + 4 / 3) / 2])
+    torch.testing.assert_close(model.disagreement(obs, action), expected)
+    # The planner's fused step reports the same numbers.
+    _, fused = model.step(obs, action, torch.Generator().manual_seed(0), with_disagreement=True)
+    torch.testing.assert_close(fused, expected)
+    # Normalized per dim by the training targets' std (the option): dim1 scaled by 2.
+    model.target_scale.copy_(torch.tensor([1.0, 2.0]))
+    model.normalize_disagreement = True
+    torch.testing.assert_close(model.disagreement(obs, action), torch.tensor([(1 + 1 / 3) / 2, (4 + 1 / 3) / 2]))
+
+
+def test_epsilon_follows_eq_3_2_with_running_maximum():
+    schedule = EpsilonSchedule()
+    sequence = [0.4, 0.2, 0.1, 0.8, 0.4, 0.0]
+    expected = [1.0, 0.5, 0.25, 1.0, 0.5, 0.0]  # a new maximum gives eps = 1
+    assert [schedule.update(s) for s in sequence] == pytest.approx(expected)
+    assert schedule.sigma_max == pytest.approx(0.8)
+    assert schedule.update(float("nan")) == 0.0  # a broken evaluation leaves eps unchanged
+
+
+def test_smoothed_epsilon_is_an_ema_and_rate_one_is_the_thesis_law():
+    smooth = EpsilonSchedule(smoothing=0.5)
+    values = [smooth.update(s) for s in (1.0, 0.0, 0.0)]
+    # EMA: 1, 0.5, 0.25 ; max stays 1
+    assert values == pytest.approx([1.0, 0.5, 0.25])
+    thesis = EpsilonSchedule(smoothing=1.0)
+    assert [thesis.update(s) for s in (1.0, 0.0, 0.0)] == pytest.approx([1.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    ("eps", "trial", "steps", "expected"),
+    [
+        (1.0, 200, 3000, 200),      # trial_length / 1
+        (0.8, 200, 3000, 250),      # 200 / 0.8
+        (0.5, 200, 3000, 300),      # 400 capped at num_steps / 10 = 300
+        (0.05, 1000, 200000, 20000),  # 1000 / 0.05 = 20000 = cap
+        (0.1, 1000, 200000, 10000),
+        (0.0, 150, 15000, 1500),    # eps 0: the cap
+        (2.0, 200, 3000, 200),      # never below trial_length
+    ],
+)
+def test_adaptive_uncertainty_frequency(eps, trial, steps, expected):
+    assert adaptive_frequency(eps, trial, steps) == expected
+
+
+def test_uncertainty_sampling_schedule():
+    sampling = UncertaintySampling(frequency=200, adaptive=True, trial_length=200, num_steps=3000)
+    assert sampling.due(200)
+    sampling.collected(200, epsilon=0.5)  # -> 300 (capped)
+    assert sampling.frequency == 300
+    assert not sampling.due(450) and sampling.due(500)
+    fixed = UncertaintySampling(frequency=100, adaptive=False, trial_length=200, num_steps=3000)
+    fixed.collected(200, epsilon=0.01)
+    assert fixed.frequency == 100
+
+
+def _model(seed: int = 0) -> DynamicsModel:
+    ensemble = GaussianEnsemble(3, 2, ensemble_size=5, hidden_size=16, num_hidden_layers=2,
+                                generator=torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        for i, layer in enumerate([*ensemble.hidden, ensemble.head]):
+            layer.bias.normal_(std=0.3, generator=torch.Generator().manual_seed(10 + i))
+    return DynamicsModel(ensemble, obs_dim=2, action_dim=1, obs_to_model_input=identity_obs)
+
+
+def _agent(model, objective, seed=3, population=40):
+    gen = torch.Generator().manual_seed(seed)
+    reward = lambda a, s: -(s**2).sum(-1, keepdim=True)  # noqa: E731
+    sampler = TrajectorySampler(model, reward, no_termination, num_particles=5, generator=gen, step_objective=objective)
+    cem = CEMOptimizer(4, population, 0.1, 0.1, torch.tensor([-1.0]), torch.tensor([1.0]))
+    return MPCAgent(cem, sampler, horizon=6, device=torch.device("cpu"))
+
+
+def test_epsilon_zero_plans_exactly_what_pets_plans():
+    model = _model()
+    pets, explore = _agent(model, None), _agent(model, ExplorationObjective(epsilon=0.0))
+    obs = np.array([0.3, -0.2], dtype=np.float32)
+    for _ in range(4):
+        a, b = pets.act(obs), explore.act(obs)
+        assert np.array_equal(a, b)
+        obs = (obs + 0.1 * a.repeat(2)).astype(np.float32)
+
+
+class RegionEnsemble(nn.Module):
+    """Members agree (delta = 0.2 a) except where x > 0.3 (or x < -0.3): there they disagree."""
+
+    def __init__(self, side: float):
+        super().__init__()
+        self.in_size, self.out_size, self.ensemble_size, self.side = 2, 1, 5, side
+        self.offsets = torch.linspace(-1, 1, 5).view(5, 1, 1)
+
+    def forward(self, x, members=None):
+        offsets = self.offsets if members is None else self.offsets[members]
+        s, a = x[..., :1], x[..., 1:]
+        in_region = (s * self.side > 0.3).to(x.dtype)
+        mean = 0.2 * a + offsets * in_region
+        return mean, torch.full_like(mean, -20.0)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_epsilon_one_heads_into_the_region_of_disagreement(side):
+    model = DynamicsModel(RegionEnsemble(side), obs_dim=1, action_dim=1, obs_to_model_input=identity_obs,
+                          propagation="fixed_model")
+    gen = torch.Generator().manual_seed(0)
+    zero_reward = lambda a, s: torch.zeros(s.shape[0], 1)  # noqa: E731
+    sampler = TrajectorySampler(model, zero_reward, no_termination, num_particles=10, generator=gen,
+                                step_objective=ExplorationObjective(epsilon=1.0))
+    cem = CEMOptimizer(5, 100, 0.1, 0.1, torch.tensor([-1.0]), torch.tensor([1.0]))
+    agent = MPCAgent(cem, sampler, horizon=5, device=torch.device("cpu"))
+    plan = agent.plan_actions(np.zeros(1, dtype=np.float32))
+    assert plan[0, 0] * side > 0.5, plan.flatten()
+    assert float(plan[:2, 0].sum()) * side * 0.2 > 0.3  # the plan reaches the region within two steps
+
+
+class _RewardOnlyNeedingDisagreement:
+    needs_disagreement = True
+
+    def __call__(self, reward, disagreement):
+        assert disagreement is not None
+        return reward
+
+
+@pytest.mark.parametrize("propagation", ["random_model", "fixed_model"])
+def test_fused_forward_gives_the_same_rollouts(propagation):
+    """The all-member forward (exploration) steps particles exactly as the grouped one (PETS)."""
+    model = _model(seed=4)
+    model.propagation = propagation
+    reward = lambda a, s: -(s**2).sum(-1, keepdim=True)  # noqa: E731
+    obs = torch.tensor([0.2, 0.1])
+    population = torch.rand(30, 6, 1, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    values = []
+    for objective in (None, _RewardOnlyNeedingDisagreement()):
+        sampler = TrajectorySampler(model, reward, no_termination, 5, torch.Generator().manual_seed(9), objective)
+        values.append(sampler.evaluate(obs, population))
+    torch.testing.assert_close(values[0], values[1], rtol=1e-5, atol=1e-5)
+
+
+def test_objective_weights_reward_and_mapped_disagreement():
+    objective = ExplorationObjective("log1p", "identity", epsilon=0.25)
+    reward, var = torch.tensor([1.0, 2.0]), torch.tensor([0.0, math.e - 1])
+    torch.testing.assert_close(objective(reward, var), 0.75 * reward + 0.25 * torch.tensor([0.0, 1.0]))
+    objective.enabled = False  # pi_u of explore-policy: the reward alone
+    torch.testing.assert_close(objective(reward, var), reward)
+    with pytest.raises(ValueError, match="unknown map 'cube'"):
+        ExplorationObjective("cube")
+
+
+SMALL = ["train.num_steps=330", "train.freq_model_checkpoint=110", "planner.population_size=30",
+         "planner.num_particles=5", "planner.horizon=8", "planner.num_iterations=2", "device=cpu"]
+
+
+def _rows(path):
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k not in ("wall_time", "duration_s")} for r in csv.DictReader(f)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agent", ["explore-random", "explore-policy"])
+def test_exploration_run_logs_and_resumes_exactly(tmp_path, agent):
+    """A short exploration run logs eps and D_unc accounting; resuming mid-run reproduces it."""
+    config = load_config("cartpole", agent, preset="tiny", overrides=SMALL)
+    ref = RunDirectory(tmp_path / "ref")
+    ref.path.mkdir()
+    TrainingRun(config, ref).run(progress=False)
+    rows = _rows(ref.path / "results.csv")
+    unc = _rows(ref.path / "uncertainty.csv")
+    assert [int(r["env_step"]) for r in unc] == [200, 250, 300]
+    assert float(unc[0]["epsilon"]) == 1.0 and unc[0]["d_unc_refreshed"] == "1"  # first D_unc: a new maximum
+    assert all(0.0 <= float(r["epsilon"]) <= 1.0 for r in unc)
+    last = rows[-1]
+    assert int(last["uncertainty_env_steps"]) > 0
+    assert int(last["total_env_steps"]) == int(last["env_step"]) + int(last["uncertainty_env_steps"])
+
+    # Stop after the checkpoint at step 220, as a kill would, then resume in a new process state.
+    cut = RunDirectory(tmp_path / "cut")
+    cut.path.mkdir()
+    first = TrainingRun(config, cut)
+    first.run(progress=False, until=220)
+    assert not cut.is_finished()
+    resumed = TrainingRun(config, cut)
+    assert resumed.load_checkpoint() and resumed.env_step == 220
+    resumed.run(progress=False)
+    assert _rows(cut.path / "results.csv") == rows
+    assert _rows(cut.path / "uncertainty.csv") == unc
