@@ -12,10 +12,16 @@ status 2, before any run directory is created.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
 from mbexplore.config import AGENTS, ConfigError, ExperimentConfig, load_config, task_presets
+
+
+COMMAND_MODULES = ("mbexplore.analysis.commands", "mbexplore.render")
+"""Modules adding subcommands: each has ``register(subparsers)``, which adds its
+parsers and sets ``handler=function(args) -> exit code`` on them."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,6 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--agent", default="pets")
     show.add_argument("--preset", default="thesis")
     show.add_argument("--config", dest="config_file", metavar="FILE")
+    for module_name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:
+                raise
+            continue
+        module.register(sub)
     return parser
 
 
@@ -166,7 +180,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if extra:
         args.items = list(args.items) + extra
-    return {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}[args.command](args)
+    handlers = {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}
+    handler = handlers.get(args.command) or args.handler
+    return handler(args)
 
 
 if __name__ == "__main__":
