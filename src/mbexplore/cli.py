@@ -64,8 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as err:
-            if err.name != module_name:
-                raise
+            if err.name is None or not (module_name + ".").startswith(err.name + "."):
+                raise  # a module that exists but fails to import is a bug, not an absence
             continue
         module.register(sub)
     return parser
