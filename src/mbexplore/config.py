@@ -83,7 +83,7 @@ class ModelTrainingConfig(_Section):
 class PlannerConfig(_Section):
     """MPC with CEM over action sequences (thesis Alg. 2.2) and trajectory sampling."""
 
-    optimizer: Literal["cem"] = "cem"
+    optimizer: Literal["cem", "icem"] = "cem"
     horizon: int = Field(15, ge=1)
     population_size: int = Field(350, ge=2)
     num_iterations: int = Field(5, ge=1)
@@ -92,6 +92,9 @@ class PlannerConfig(_Section):
     clipped_normal: bool = False
     return_mean_elites: bool = True
     num_particles: int = Field(20, ge=1)
+    noise_beta: float = Field(2.0, ge=0, description="iCEM: colored-noise exponent (0 = white)")
+    population_decay: float = Field(1.25, ge=1, description="iCEM: population shrinks by this factor per iteration")
+    keep_elite_fraction: float = Field(0.3, ge=0, le=1, description="iCEM: share of elites carried over")
     precision: Literal["fp32", "bf16", "fp16"] = Field(
         "fp32", description="dtype of the model forward in planning; states and returns stay fp32"
     )

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from mbexplore.planning.cem import CEMOptimizer
+from mbexplore.planning.icem import ICEMOptimizer
 from mbexplore.planning.trajectory_sampling import TrajectorySampler
 
 
@@ -55,6 +56,8 @@ class MPCAgent:
 
     def reset(self) -> None:
         self.plan = self.midpoint.expand(self.horizon, -1).clone()
+        if hasattr(self.optimizer, "reset"):
+            self.optimizer.reset()  # iCEM forgets the elites it carries across steps
 
     @torch.inference_mode()
     def plan_actions(self, obs: np.ndarray) -> torch.Tensor:
@@ -73,7 +76,12 @@ class MPCAgent:
         return action
 
     def state_dict(self) -> dict:
-        return {"plan": self.plan.cpu()}
+        state = {"plan": self.plan.cpu()}
+        if hasattr(self.optimizer, "state_dict"):
+            state["optimizer"] = self.optimizer.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.plan = state["plan"].to(self.device)
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(state["optimizer"])

@@ -11,7 +11,7 @@ import torch
 
 from mbexplore.config import ExperimentConfig
 from mbexplore.models import DynamicsModel, EnsembleTrainer, GaussianEnsemble
-from mbexplore.planning import CEMOptimizer, MPCAgent, TrajectorySampler
+from mbexplore.planning import CEMOptimizer, ICEMOptimizer, MPCAgent, TrajectorySampler
 from mbexplore.planning.trajectory_sampling import StepObjective
 from mbexplore.tasks import Task
 from mbexplore.tasks.base import RewardFn
@@ -99,14 +99,17 @@ def build_mpc_agent(
         generator=generator,
         step_objective=step_objective,
     )
-    optimizer = CEMOptimizer(
-        num_iterations=p.num_iterations,
-        population_size=p.population_size,
-        elite_ratio=p.elite_ratio,
-        alpha=p.alpha,
+    bounds = dict(
         lower_bound=torch.as_tensor(action_low, dtype=torch.float32, device=device),
         upper_bound=torch.as_tensor(action_high, dtype=torch.float32, device=device),
-        clipped_normal=p.clipped_normal,
-        return_mean_elites=p.return_mean_elites,
     )
+    common = dict(num_iterations=p.num_iterations, population_size=p.population_size, elite_ratio=p.elite_ratio,
+                  alpha=p.alpha, return_mean_elites=p.return_mean_elites, **bounds)
+    if p.optimizer == "icem":
+        optimizer: CEMOptimizer = ICEMOptimizer(
+            **common, noise_beta=p.noise_beta, population_decay=p.population_decay,
+            keep_elite_fraction=p.keep_elite_fraction,
+        )
+    else:
+        optimizer = CEMOptimizer(**common, clipped_normal=p.clipped_normal)
     return MPCAgent(optimizer, sampler, horizon=p.horizon, device=device)

@@ -1,0 +1,120 @@
+"""iCEM: the improved cross-entropy method (Pinneri et al. 2020; thesis ref. [3]).
+
+Same interface as :class:`~mbexplore.planning.cem.CEMOptimizer`, with the
+paper's changes that cut the number of sampled sequences:
+
+* colored noise: samples are correlated in time, with power spectrum
+  ``1 / f**noise_beta`` (beta = 0 is CEM's white noise; 2 gives smooth actions);
+* a decaying population: iteration ``i`` samples
+  ``max(population_size * population_decay**-i, 2 * num_elites)`` sequences;
+* elites kept: a fraction ``keep_elite_fraction`` of the elites joins the next
+  iteration's candidates, and the final elites, shifted by one step, join the
+  first iteration of the next environment step (reset at episode starts);
+* the distribution's mean itself is evaluated in the last iteration;
+* ``return_mean_elites=False`` executes the best sequence seen ("best action").
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from mbexplore.planning.cem import CEMOptimizer, Objective
+
+
+def colored_noise(
+    shape: tuple[int, int, int], beta: float, generator: torch.Generator, device: torch.device, dtype: torch.dtype
+) -> torch.Tensor:
+    """Standard-normal noise (P, H, A) whose power along H falls as ``1 / f**beta``.
+
+    Gaussian Fourier coefficients are scaled by ``f**(-beta/2)`` and transformed
+    back; each sequence is then scaled to unit variance per action dim.
+    """
+    population, horizon, action_dim = shape
+    if beta == 0:
+        return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+    freqs = torch.fft.rfftfreq(horizon, device=device, dtype=torch.float32)
+    freqs[0] = freqs[1] if horizon > 1 else 1.0  # the zero frequency gets the lowest nonzero one's weight
+    scale = freqs ** (-beta / 2)
+    n_freq = freqs.numel()
+    real = torch.randn(population, action_dim, n_freq, generator=generator, device=device)
+    imag = torch.randn(population, action_dim, n_freq, generator=generator, device=device)
+    signal = torch.fft.irfft(torch.complex(real * scale, imag * scale), n=horizon, dim=-1)
+    signal = (signal - signal.mean(dim=-1, keepdim=True)) / signal.std(dim=-1, keepdim=True).clamp_min(1e-8) if horizon > 1 else signal
+    return signal.transpose(1, 2).to(dtype)  # (P, H, A)
+
+
+class ICEMOptimizer(CEMOptimizer):
+    """iCEM (see the module docstring); samples are clipped to the bounds."""
+
+    def __init__(
+        self,
+        num_iterations: int,
+        population_size: int,
+        elite_ratio: float,
+        alpha: float,
+        lower_bound: torch.Tensor,
+        upper_bound: torch.Tensor,
+        return_mean_elites: bool = True,
+        noise_beta: float = 2.0,
+        population_decay: float = 1.25,
+        keep_elite_fraction: float = 0.3,
+    ):
+        super().__init__(num_iterations, population_size, elite_ratio, alpha, lower_bound, upper_bound,
+                         clipped_normal=True, return_mean_elites=return_mean_elites)
+        self.noise_beta = noise_beta
+        self.population_decay = population_decay
+        self.keep_elite_fraction = keep_elite_fraction
+        self.num_kept = int(math.floor(keep_elite_fraction * self.num_elites))
+        self.kept_elites: torch.Tensor | None = None  # (K', H, A) carried to the next step
+        self.last_num_sequences = 0  # sequences evaluated by the last optimize (model cost / (particles * H))
+
+    def population_at(self, iteration: int) -> int:
+        return max(int(self.population_size * self.population_decay ** (-iteration)), 2 * self.num_elites)
+
+    def reset(self) -> None:
+        self.kept_elites = None
+
+    def optimize(self, objective: Objective, initial_mean: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        mu = initial_mean.clone()
+        var = self.initial_variance(mu.shape[0]).to(mu)
+        best_value = torch.tensor(-math.inf, device=mu.device)
+        best = mu.clone()
+        carried = None
+        if self.kept_elites is not None and self.num_kept > 0:
+            # Last step's elites, shifted by one step like the mean (its last step refilled).
+            carried = torch.cat([self.kept_elites[:, 1:], initial_mean[-1:].expand(self.kept_elites.shape[0], 1, -1)], 1)
+        evaluated = 0
+        elites = mu.unsqueeze(0)
+        for i in range(self.num_iterations):
+            n = self.population_at(i)
+            noise = colored_noise((n, *mu.shape), self.noise_beta, generator, mu.device, mu.dtype)
+            population = torch.clamp(mu + noise * var.sqrt(), self.lower_bound, self.upper_bound)
+            extra = [carried] if carried is not None else []
+            if i == self.num_iterations - 1:
+                extra.append(mu.unsqueeze(0))
+            if extra:
+                population = torch.cat([population, *extra])
+            values = objective(population)
+            evaluated += population.shape[0]
+            values = torch.where(torch.isnan(values), torch.full_like(values, -math.inf), values)
+            k = min(self.num_elites, population.shape[0])
+            elite_values, elite_idx = values.topk(k)
+            elites = population[elite_idx]
+            mu = self.alpha * mu + (1 - self.alpha) * elites.mean(dim=0)
+            var = self.alpha * var + (1 - self.alpha) * elites.var(dim=0, unbiased=False)
+            improved = elite_values[0] > best_value
+            best = torch.where(improved, elites[0], best)
+            best_value = torch.maximum(elite_values[0], best_value)
+            carried = elites[: self.num_kept] if self.num_kept > 0 else None
+        self.kept_elites = elites[: self.num_kept].clone() if self.num_kept > 0 else None
+        self.last_num_sequences = evaluated
+        return mu if self.return_mean_elites else best
+
+    def state_dict(self) -> dict:
+        return {"kept_elites": None if self.kept_elites is None else self.kept_elites.cpu()}
+
+    def load_state_dict(self, state: dict) -> None:
+        kept = state.get("kept_elites")
+        self.kept_elites = None if kept is None else kept.to(self.lower_bound.device)
