@@ -49,7 +49,7 @@ def test_presets_are_listed():
         ({"overrides": ["dynamics.num_elites=9"]}, "num_elites (9) must be <= ensemble_size (5)"),
         ({"agent": "explore-random", "overrides": ["dynamics.ensemble_size=1", "dynamics.num_elites=1"]},
          "needs dynamics.ensemble_size >= 2"),
-        ({"preset": "huge"}, "unknown preset 'huge' for task 'cartpole' (allowed: thesis, tiny"),
+        ({"preset": "huge"}, "unknown preset 'huge' for task 'cartpole' (allowed: thesis, icem, tiny"),
     ],
 )
 def test_bad_configuration_is_one_line_naming_the_problem(kwargs, fragment):
