@@ -1,0 +1,49 @@
+"""The same components on CUDA (skipped where torch sees no GPU)."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from mbexplore.config import load_config
+from mbexplore.runner.build import build_model, build_mpc_agent, resolve_device
+from mbexplore.tasks import get_task
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+
+
+def test_auto_device_is_cuda_exactly_when_available():
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="no CUDA device"):
+            resolve_device("cuda")
+
+
+@cuda
+def test_planning_on_cuda_matches_cpu_shapes_and_bounds():
+    config = load_config("cartpole", preset="tiny")
+    task = get_task("cartpole", 200)
+    device = torch.device("cuda")
+    model = build_model(config, task, device, torch.Generator().manual_seed(0))
+    generator = torch.Generator(device=device).manual_seed(0)
+    agent = build_mpc_agent(config, task, model, np.array([-1.0]), np.array([1.0]), generator)
+    action = agent.act(np.zeros(4, dtype=np.float32))
+    assert action.shape == (1,) and -1 <= action[0] <= 1
+    cpu_model = build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(0))
+    x = torch.randn(5, 64, 5)
+    with torch.no_grad():
+        torch.testing.assert_close(model.ensemble(x.to(device))[0].cpu(), cpu_model.ensemble(x)[0], atol=1e-4, rtol=1e-4)
+
+
+@cuda
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_tiny_cartpole_run_on_cuda(cli, tmp_path, precision):
+    out = tmp_path / "run"
+    result = cli("train", "cartpole", "--preset", "tiny", "--device", "cuda", "--quiet", "--steps", "300",
+                 f"planner.precision={precision}", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    with open(out / "results.csv") as f:
+        assert len(list(csv.DictReader(f))) > 0
