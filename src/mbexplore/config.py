@@ -247,17 +247,19 @@ def load_config(
     known_tasks: list[str] | None = None,
 ) -> ExperimentConfig:
     """Assemble and validate a run configuration from its layers (see module docstring)."""
-    if known_tasks is not None and task not in known_tasks:
-        raise ConfigError(f"unknown task '{task}' (allowed: {', '.join(known_tasks)})")
+    # "<task>:<variant>" trains on a reward variant of <task> (tasks.get_task) with <task>'s presets.
+    base_task = task.partition(":")[0]
+    if known_tasks is not None and base_task not in known_tasks:
+        raise ConfigError(f"unknown task '{base_task}' (allowed: {', '.join(known_tasks)})")
     if agent not in AGENTS:
         raise ConfigError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
-    presets = task_presets(task)
+    presets = task_presets(base_task)
     if preset not in presets:
         raise ConfigError(
-            f"unknown preset '{preset}' for task '{task}' (allowed: {', '.join(presets) or 'none'})"
+            f"unknown preset '{preset}' for task '{base_task}' (allowed: {', '.join(presets) or 'none'})"
         )
     task_layer = _load_yaml(
-        (PRESET_ROOT / "tasks" / task / f"{preset}.yaml").read_text(), f"preset {task}/{preset}"
+        (PRESET_ROOT / "tasks" / base_task / f"{preset}.yaml").read_text(), f"preset {base_task}/{preset}"
     )
     per_agent = task_layer.pop("per_agent", {}) or {}
     agent_file = PRESET_ROOT / "agents" / f"{agent}.yaml"

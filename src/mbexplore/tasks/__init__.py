@@ -1,6 +1,13 @@
 """Tasks: a gymnasium environment plus torch reward/termination for planning.
 
 ``get_task(name, trial_length)`` builds one; ``TASKS`` lists what exists.
+``<task>:<variant>`` (e.g. ``halfcheetah:velocity_4``) is the task trained on one
+of its reward variants (:meth:`Task.for_variant`).
+
+The MuJoCo tasks (halfcheetah, walker2d, reacher) need the optional ``mujoco``
+extra only to build their environments: their modules import no MuJoCo, and
+``make_env`` raises :class:`~mbexplore.config.ConfigError` with the install
+command where it is missing.
 """
 
 from __future__ import annotations
@@ -9,20 +16,37 @@ from collections.abc import Callable
 
 import gymnasium as gym
 
+from mbexplore.config import ConfigError
 from mbexplore.tasks.base import Task
 from mbexplore.tasks.cartpole import cartpole_task
+from mbexplore.tasks.halfcheetah import halfcheetah_task
+from mbexplore.tasks.reacher import reacher_task
+from mbexplore.tasks.walker2d import walker2d_task
 
 TASKS: dict[str, Callable[[int], Task]] = {
     "cartpole": cartpole_task,
+    "halfcheetah": halfcheetah_task,
+    "walker2d": walker2d_task,
+    "reacher": reacher_task,
 }
 """Task name -> factory taking the trial length (time limit) in steps."""
 
 
 def get_task(name: str, trial_length: int) -> Task:
-    """Build the task ``name`` with episodes of at most ``trial_length`` steps."""
-    if name not in TASKS:
-        raise KeyError(f"unknown task '{name}' (allowed: {', '.join(TASKS)})")
-    return TASKS[name](trial_length)
+    """Build the task ``name`` (or ``<task>:<variant>``) with episodes of at most ``trial_length`` steps."""
+    base, has_variant, variant = name.partition(":")
+    if base not in TASKS:
+        raise KeyError(f"unknown task '{base}' (allowed: {', '.join(TASKS)})")
+    task = TASKS[base](trial_length)
+    if not has_variant:
+        return task
+    try:
+        return task.for_variant(variant)
+    except KeyError:
+        allowed = [*task.reward_variants, *getattr(task.reward_variants, "patterns", ())]
+        raise ConfigError(
+            f"unknown reward variant '{variant}' for task {base} (allowed: {', '.join(allowed) or 'none'})"
+        ) from None
 
 
 def _register_with_gymnasium() -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pickle
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
@@ -62,6 +62,11 @@ class Task:
             not ``next - current`` (SPEC ``no_delta_list``).
         reward_variants: named alternative rewards (transfer tasks, thesis 5.5).
         description: one line for ``mbexplore tasks``.
+        save_env_state / load_env_state: snapshot and restore an environment exactly
+            (exact resume); the default pickles the whole object.
+        make_variant_env: builds an environment whose reward is the named reward
+            variant's, so that a variant can be trained on (:meth:`for_variant`);
+            None when the task's variants are for planning only.
     """
 
     name: str
@@ -76,6 +81,7 @@ class Task:
     description: str = ""
     save_env_state: Callable[[gym.Env], Any] = pickle_env_state
     load_env_state: Callable[[gym.Env, Any], gym.Env] = unpickle_env_state
+    make_variant_env: Callable[[str], gym.Env] | None = None
 
     @property
     def model_input_obs_dim(self) -> int:
@@ -90,3 +96,24 @@ class Task:
             allowed = ", ".join(["default", *self.reward_variants])
             raise KeyError(f"unknown reward variant '{variant}' for {self.name} (allowed: {allowed})")
         return self.reward_variants[variant]
+
+    def for_variant(self, variant: str | None) -> "Task":
+        """This task with a reward variant as its own reward, to train on it.
+
+        Planning (``reward_fn``) and the environment (``make_env``) both use the
+        variant's reward; termination, dims and preprocessing stay the task's.
+        The result is named ``<task>:<variant>``, as on the command line.
+        ``None`` or ``"default"`` returns the task itself.
+        """
+        if variant is None or variant == "default":
+            return self
+        reward_fn = self.reward(variant)
+        if self.make_variant_env is None:
+            raise KeyError(f"task {self.name} cannot train on its reward variant '{variant}' (no environment for it)")
+        make_variant_env = self.make_variant_env
+        return replace(
+            self,
+            name=f"{self.name}:{variant}",
+            make_env=lambda: make_variant_env(variant),
+            reward_fn=reward_fn,
+        )
