@@ -1,0 +1,58 @@
+"""Reduced-precision planning (bf16): close to fp32 on a trained model, and still solves cart-pole."""
+
+from __future__ import annotations
+
+import copy
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from mbexplore.config import load_config
+from mbexplore.runner.build import build_mpc_agent
+from mbexplore.runner.loop import TrainingRun
+from mbexplore.runner.run_dir import RunDirectory
+
+# With the same random draws, bf16 rollouts pick (nearly) the same elites, so the
+# first planned action stays within this distance of the fp32 one (actions in [-1, 1]).
+FIRST_ACTION_TOLERANCE = 0.15
+
+
+@pytest.fixture(scope="module")
+def trained_cartpole(tmp_path_factory):
+    config = load_config("cartpole", preset="tiny", overrides=["train.num_steps=400", "device=cpu"])
+    directory = RunDirectory(tmp_path_factory.mktemp("run"))
+    run = TrainingRun(config, directory)
+    run.run(progress=False)
+    return config, run
+
+
+@pytest.mark.slow
+def test_bf16_first_action_is_close_to_fp32(trained_cartpole):
+    config, run = trained_cartpole
+    config = config.model_copy(update={"planner": config.planner.model_copy(update={"population_size": 200})})
+    states = np.random.default_rng(0).uniform(-0.05, 0.05, size=(10, 4)).astype(np.float32)
+    gaps = []
+    for state in states:
+        actions = {}
+        for precision in ("fp32", "bf16"):
+            cfg = config.model_copy(update={"planner": config.planner.model_copy(update={"precision": precision})})
+            model = copy.deepcopy(run.model)
+            agent = build_mpc_agent(cfg, run.task, model, np.array([-1.0]), np.array([1.0]),
+                                    torch.Generator().manual_seed(11))
+            actions[precision] = agent.act(state)[0]
+        gaps.append(abs(actions["fp32"] - actions["bf16"]))
+    assert np.median(gaps) < FIRST_ACTION_TOLERANCE / 3, gaps
+    assert max(gaps) < FIRST_ACTION_TOLERANCE, gaps
+
+
+@pytest.mark.slow
+def test_bf16_cartpole_run_solves_the_task(cli, tmp_path):
+    out = tmp_path / "run"
+    result = cli("train", "cartpole", "--preset", "tiny", "--quiet", "device=cpu", "planner.precision=bf16",
+                 "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    with open(out / "results.csv") as f:
+        returns = [float(r["episode_reward"]) for r in csv.DictReader(f) if int(r["env_step"]) > 200]
+    assert max(returns) == 200.0, returns
