@@ -1,0 +1,286 @@
+"""The analysis subcommands of ``mbexplore`` (loaded by :data:`mbexplore.cli.COMMAND_MODULES`).
+
+    mbexplore evaluate RUN_DIR... [--checkpoint STEP|all|final] [--episodes N] [--task VARIANT] [--seed S] [planner.key=value ...]
+    mbexplore uncertainty RUN_DIR... [--data-dir DIR]
+    mbexplore sweep --tasks T... --agents A... --seeds S... --out RUN_ROOT [--backend local|ray] [key=value ...]
+    mbexplore plot RUN_ROOT --out DIR [--x train|total] [--no-reference] [--reference-dir PATH]
+    mbexplore report RUN_ROOT --out report.html [--x train|total] [--no-reference] [--reference-dir PATH]
+
+Every problem with the input is one line on stderr, exit status 2, and
+nothing written.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+from mbexplore.analysis.runs import AnalysisError
+
+
+def _fail(message: str) -> int:
+    print(f"mbexplore: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _say(args, message: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(message, flush=True)
+
+
+def _split_overrides(items) -> tuple[list[str], list[str]]:
+    """(plain items, key=value overrides), in their order."""
+    items = list(items or [])
+    return [i for i in items if "=" not in i], [i for i in items if "=" in i]
+
+
+def _load_runs(paths):
+    from mbexplore.analysis.runs import load_run
+
+    if not paths:
+        raise AnalysisError("no RUN_DIR given")
+    return [load_run(p) for p in paths]
+
+
+def _reference(args):
+    from mbexplore.analysis.reference import ReferenceRuns, find_reference_dir
+
+    if args.no_reference:
+        return None
+    root = find_reference_dir(args.reference_dir)
+    if not root.is_dir():
+        raise AnalysisError(f"reference dir '{root}' does not exist (give --reference-dir PATH, or --no-reference)")
+    return ReferenceRuns(root)
+
+
+# ----------------------------------------------------------------------------- handlers
+
+
+def cmd_evaluate(args) -> int:
+    """Checkpoint returns planning with PETS (no exploration) -> evaluation.csv in each run."""
+    from mbexplore.analysis.evaluate import evaluate_run, plan_evaluation
+
+    try:
+        paths, overrides = _split_overrides(args.items)
+        if args.episodes < 1:
+            raise AnalysisError(f"--episodes must be >= 1 (got {args.episodes})")
+        if args.seed < 0:
+            raise AnalysisError(f"--seed must be >= 0 (got {args.seed})")
+        runs = _load_runs(paths)
+        plans = [plan_evaluation(run, args.checkpoint, args.variants or [], overrides, args.device) for run in runs]
+        for plan in plans:
+            evaluate_run(plan, args.episodes, args.seed, report=lambda line: _say(args, line))
+            _say(args, f"wrote {plan.run.path / 'evaluation.csv'}")
+    except AnalysisError as err:
+        return _fail(str(err))
+    return 0
+
+
+def cmd_uncertainty(args) -> int:
+    """Eq. 3.4 of every checkpoint on one random-policy dataset per task -> checkpoint_uncertainty.csv."""
+    from mbexplore.analysis.uncertainty import checkpoint_uncertainties
+
+    try:
+        paths, overrides = _split_overrides(args.items)
+        if overrides:
+            raise AnalysisError(f"unexpected override '{overrides[0]}' (uncertainty takes run directories only)")
+        if args.trajectories < 1:
+            raise AnalysisError(f"--trajectories must be >= 1 (got {args.trajectories})")
+        runs = _load_runs(paths)
+        checkpoint_uncertainties(runs, data_dir=args.data_dir, trajectories=args.trajectories,
+                                 data_seed=args.data_seed, device=args.device, report=lambda line: _say(args, line))
+    except AnalysisError as err:
+        return _fail(str(err))
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """Run (or continue) a grid of runs with a live progress table."""
+    from mbexplore.analysis import sweep
+
+    try:
+        tasks, task_overrides = _split_overrides(args.tasks)
+        agents, agent_overrides = _split_overrides(args.agents)
+        seed_items, seed_overrides = _split_overrides(args.seeds)
+        overrides = task_overrides + agent_overrides + seed_overrides + _split_overrides(args.items)[1]
+        stray = _split_overrides(args.items)[0]
+        if stray:
+            raise AnalysisError(f"unexpected argument '{stray[0]}' (overrides are key=value, e.g. planner.horizon=20)")
+        seeds = sweep.parse_seeds(seed_items)
+        if args.backend == "local":
+            for flag, value in (("--address", args.address), ("--gpus-per-run", args.gpus_per_run),
+                                ("--cpus-per-run", args.cpus_per_run)):
+                if value is not None:
+                    raise AnalysisError(f"{flag} applies to --backend ray (the local backend uses --workers)")
+            workers = args.workers if args.workers is not None else sweep.default_workers()
+            if workers < 1:
+                raise AnalysisError(f"--workers must be >= 1 (got {workers})")
+            threads = max(1, sweep.available_cores() // workers)
+        else:
+            if args.workers is not None:
+                raise AnalysisError("--workers applies to --backend local (Ray places runs by --cpus-per-run and --gpus-per-run)")
+            sweep.import_ray()
+            cpus = 1.0 if args.cpus_per_run is None else args.cpus_per_run
+            gpus = 0.0 if args.gpus_per_run is None else args.gpus_per_run
+            if cpus <= 0 or gpus < 0:
+                raise AnalysisError(f"--cpus-per-run must be > 0 and --gpus-per-run >= 0 (got {cpus}, {gpus})")
+            threads = max(1, int(cpus))
+        if args.max_retries < 0 or args.refresh <= 0:
+            raise AnalysisError("--max-retries must be >= 0 and --refresh > 0")
+        warn = lambda line: print(f"mbexplore: warning: {line}", file=sys.stderr)  # noqa: E731
+        jobs = sweep.plan_sweep(tasks, agents, seeds, args.out, preset=args.preset, steps=args.steps,
+                                overrides=overrides, threads=threads, warn=warn)
+    except AnalysisError as err:
+        return _fail(str(err))
+
+    table = sweep.ProgressTable(jobs)
+    where = (f"local, {workers} at a time, {threads} torch thread{'s' if threads != 1 else ''} each"
+             if args.backend == "local" else f"ray ({args.address or 'private instance on 127.0.0.1'})")
+    print(f"sweep: {len(jobs)} runs under {Path(args.out).resolve()} ({where})", flush=True)
+    try:
+        if args.backend == "local":
+            sweep.run_local(jobs, workers, table, refresh=args.refresh)
+        else:
+            sweep.run_ray(jobs, table, address=args.address, cpus_per_run=cpus, gpus_per_run=gpus,
+                          max_retries=args.max_retries, refresh=args.refresh)
+    except KeyboardInterrupt:
+        print("\ninterrupted; run the same sweep command again to continue (runs resume from their checkpoints)",
+              file=sys.stderr)
+        return 130
+    for row in table.failures:
+        print(f"mbexplore: run {row.job.run_dir} failed: {row.error}", file=sys.stderr)
+    return 1 if table.failures else 0
+
+
+def cmd_plot(args) -> int:
+    """The chapter-5 figure set of a run root, as PNG and PDF."""
+    from mbexplore.analysis.plots import make_figures
+    from mbexplore.analysis.runs import discover_runs
+
+    try:
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise AnalysisError(f"--out {out} is a file; give a folder for the figures")
+        reference = _reference(args)
+        if args.smooth < 0:
+            raise AnalysisError(f"--smooth must be >= 0 (got {args.smooth})")
+        runs = discover_runs(args.root)
+    except AnalysisError as err:
+        return _fail(str(err))
+    figures = make_figures(runs, args.x, reference, smoothing=args.smooth)
+    if not figures:
+        return _fail(f"the runs under {args.root} have no data to plot yet (no finished episode)")
+    out.mkdir(parents=True, exist_ok=True)
+    for figure in figures:
+        figure.save(out)
+        _say(args, f"wrote {out / figure.name}.png and .pdf")
+    return 0
+
+
+def cmd_report(args) -> int:
+    """One self-contained HTML report: figures, tables at the thesis's marks, configs."""
+    from mbexplore.analysis.report import build_report, write_report
+    from mbexplore.analysis.runs import discover_runs
+
+    try:
+        out = Path(args.out)
+        if out.is_dir():
+            raise AnalysisError(f"--out {out} is a folder; give a file name such as report.html")
+        reference = _reference(args)
+        runs = discover_runs(args.root)
+    except AnalysisError as err:
+        return _fail(str(err))
+    command = getattr(args, "command_line", None) or shlex.join(["mbexplore", *sys.argv[1:]])
+    report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference)
+    write_report(report, out)
+    _say(args, f"wrote {out} ({len(report.figures)} figures, {len(runs)} runs)")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parsers
+
+
+def _add_reference_options(parser) -> None:
+    parser.add_argument("--x", choices=["train", "total"], default="train",
+                        help="x axis: training steps, or every environment interaction (D_unc included)")
+    parser.add_argument("--no-reference", action="store_true", help="leave out the thesis's curves")
+    parser.add_argument("--reference-dir", metavar="PATH",
+                        help="the thesis's runs (default: $MBEXPLORE_REFERENCE_DIR, ../shared/reference/thesis_runs "
+                             "next to the repository, else the copy shipped with mbexplore)")
+
+
+def register(subparsers) -> None:
+    """Add evaluate, uncertainty, sweep, plot and report to the ``mbexplore`` command line."""
+    evaluate = subparsers.add_parser(
+        "evaluate", help="return of checkpoint models planning with PETS (no exploration)",
+        description="Evaluate model checkpoints with PETS planning (no exploration) on the task or a reward "
+                    "variant; writes evaluation.csv in each run directory.")
+    evaluate.add_argument("items", nargs="+", metavar="RUN_DIR [planner.key=value ...]",
+                          help="run directories, then planner overrides for the evaluation")
+    evaluate.add_argument("--checkpoint", default="final", metavar="STEP|all|final",
+                          help="which checkpoints: a step (or steps, comma-separated), all, or final (default)")
+    evaluate.add_argument("--episodes", type=int, default=3, help="episodes per checkpoint and variant (default 3)")
+    evaluate.add_argument("--task", dest="variants", action="append", metavar="VARIANT",
+                          help="reward variant (default: the task's own, 'default'); repeat it, or 'all'")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")
+    evaluate.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
+                          help="where the model runs (default: the run's setting)")
+    evaluate.add_argument("--quiet", action="store_true")
+    evaluate.set_defaults(handler=cmd_evaluate)
+
+    uncertainty = subparsers.add_parser(
+        "uncertainty", help="eq. 3.4 model uncertainty of every checkpoint on fixed random-policy data",
+        description="Score every model checkpoint's uncertainty (eq. 3.4) on one random-policy dataset per task, "
+                    "shared by all runs; writes checkpoint_uncertainty.csv in each run directory.")
+    uncertainty.add_argument("items", nargs="+", metavar="RUN_DIR", help="run directories")
+    uncertainty.add_argument("--data-dir", metavar="DIR",
+                             help="where the datasets are kept (default: <run root>/_uncertainty_data)")
+    uncertainty.add_argument("--trajectories", type=int, default=10,
+                             help="random-policy trials in a newly collected dataset (default 10)")
+    uncertainty.add_argument("--data-seed", type=int, default=0, help="seed of a newly collected dataset (default 0)")
+    uncertainty.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    uncertainty.add_argument("--quiet", action="store_true")
+    uncertainty.set_defaults(handler=cmd_uncertainty)
+
+    sweep = subparsers.add_parser(
+        "sweep", help="run a grid of tasks x agents x seeds (resumable)",
+        description="Run a grid of runs under RUN_ROOT/<task>/<agent>/seed_<n>: finished runs are skipped, "
+                    "unfinished ones resume from their checkpoints.")
+    sweep.add_argument("items", nargs="*", metavar="key=value", help="config overrides for every run")
+    sweep.add_argument("--tasks", nargs="+", required=True, metavar="TASK")
+    sweep.add_argument("--agents", nargs="+", required=True, metavar="AGENT")
+    sweep.add_argument("--seeds", nargs="+", required=True, metavar="SEED")
+    sweep.add_argument("--out", required=True, metavar="RUN_ROOT")
+    sweep.add_argument("--steps", type=int, help="environment steps per run (train.num_steps)")
+    sweep.add_argument("--preset", default="thesis", help="task preset (default thesis)")
+    sweep.add_argument("--backend", choices=["local", "ray"], default="local")
+    sweep.add_argument("--workers", type=int, help="local: runs at a time (default: half the cores)")
+    sweep.add_argument("--address", help="ray: cluster address ('auto' or host:port; default: a private instance on 127.0.0.1)")
+    sweep.add_argument("--cpus-per-run", type=float, help="ray: CPUs per run (default 1)")
+    sweep.add_argument("--gpus-per-run", type=float, help="ray: GPUs per run, may be fractional (default 0)")
+    sweep.add_argument("--max-retries", type=int, default=3, help="ray: retries of a failed run (default 3)")
+    sweep.add_argument("--refresh", type=float, default=2.0, help="seconds between progress updates (default 2)")
+    sweep.set_defaults(handler=cmd_sweep)
+
+    plot = subparsers.add_parser(
+        "plot", help="the thesis's figures for a run root (PNG and PDF)",
+        description="Training return, epsilon, checkpoint uncertainty, checkpoint evaluation and transfer "
+                    "figures for every task under RUN_ROOT.")
+    plot.add_argument("root", metavar="RUN_ROOT")
+    plot.add_argument("--out", required=True, metavar="DIR")
+    _add_reference_options(plot)
+    plot.add_argument("--smooth", type=float, default=2.0,
+                      help="Gaussian smoothing of the training curves, in grid points of 1%% of the x range (default 2; 0 = none)")
+    plot.add_argument("--quiet", action="store_true")
+    plot.set_defaults(handler=cmd_plot)
+
+    report = subparsers.add_parser(
+        "report", help="one self-contained HTML report of a run root",
+        description="Figures, returns at the thesis's marks (mean ± std, IQM with a bootstrap 95%% CI), "
+                    "run configurations and the command, in one HTML file.")
+    report.add_argument("root", metavar="RUN_ROOT")
+    report.add_argument("--out", required=True, metavar="FILE")
+    _add_reference_options(report)
+    report.add_argument("--quiet", action="store_true")
+    report.set_defaults(handler=cmd_report)

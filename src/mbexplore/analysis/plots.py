@@ -1,0 +1,414 @@
+"""The thesis's chapter-5 figures for a run root, from the files in its run directories.
+
+Per task:
+
+* ``<task>_training_return``: episode return vs steps, mean ± std over seeds on
+  a common step grid, Gaussian-smoothed (figs. 5.1, 5.5, 5.9, 5.13), with the
+  thesis's curves dashed where the task is one of the thesis's;
+* ``<task>_epsilon``: eps over training (``uncertainty.csv``; figs. 5.2, 5.6, 5.10, 5.14);
+* ``<task>_model_uncertainty``: eq. 3.4 on the fixed random-policy dataset at
+  every checkpoint (``checkpoint_uncertainty.csv``; figs. 5.3, 5.7, 5.11, 5.15);
+* ``<task>_checkpoint_evaluation``: return of each checkpoint planning without
+  exploration (``evaluation.csv``, task's own reward; figs. 5.4, 5.8, 5.12, 5.16);
+* ``<task>_transfer``: return of the last evaluated checkpoint on each reward
+  variant (``evaluation.csv``; figs. 5.17, 5.18).
+
+A figure whose data no run has is left out. The x axis is training steps
+(``train``: the training environment's interactions, the random trial
+included) or every interaction (``total``: D_unc collection included).
+Figures are built on :class:`matplotlib.figure.Figure` directly (no pyplot
+state), and each plot function returns a :class:`PlotResult` whose curves and
+bars are the numbers drawn.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from scipy.ndimage import gaussian_filter1d
+
+from mbexplore.analysis.reference import THESIS_AGENT_NAMES, ReferenceRuns
+from mbexplore.analysis.runs import DEFAULT_VARIANT, RunRecord, group_runs
+from mbexplore.config import AGENTS, EXPLORATION_AGENTS
+from mbexplore.runner.run_dir import atomic_write_bytes
+
+X_AXES = ("train", "total")
+X_LABELS = {
+    "train": "training environment steps",
+    "total": "all environment steps (training + D_unc)",
+}
+GRID_POINTS = 200
+DEFAULT_SMOOTHING = 2.0
+"""Standard deviation of the Gaussian filter on the training-return curves, in grid points
+(1% of the x range each)."""
+
+
+@dataclass
+class Curve:
+    """One drawn line: the mean over seeds (and their std) on a step grid."""
+
+    label: str
+    x: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    num_seeds: int
+    reference: bool = False
+
+
+@dataclass
+class Bar:
+    """One drawn bar: the mean over seeds of a per-seed value, with the seeds' std."""
+
+    group: str
+    label: str
+    mean: float
+    std: float
+    num_seeds: int
+
+
+@dataclass
+class PlotResult:
+    """A figure and the numbers it shows."""
+
+    name: str  # file stem: <task>_<kind>
+    task: str
+    kind: str
+    figure: Figure
+    curves: list[Curve] = field(default_factory=list)
+    bars: list[Bar] = field(default_factory=list)
+
+    @property
+    def axes(self):
+        return self.figure.axes[0]
+
+    def png_bytes(self, dpi: int = 130) -> bytes:
+        buffer = io.BytesIO()
+        self.figure.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
+        return buffer.getvalue()
+
+    def save(self, out_dir: Path) -> list[Path]:
+        """``<name>.png`` and ``<name>.pdf`` in ``out_dir``, each written atomically."""
+        paths = []
+        for fmt in ("png", "pdf"):
+            buffer = io.BytesIO()
+            self.figure.savefig(buffer, format=fmt, dpi=150, bbox_inches="tight")
+            path = Path(out_dir) / f"{self.name}.{fmt}"
+            atomic_write_bytes(path, buffer.getvalue())
+            paths.append(path)
+        return paths
+
+
+# ----------------------------------------------------------------------------- numbers
+
+
+def agent_order(agents) -> list[str]:
+    """Known agents in their usual order, then any others alphabetically."""
+    known = [a for a in AGENTS if a in agents]
+    return known + sorted(a for a in agents if a not in AGENTS)
+
+
+def agent_color(agent: str) -> str:
+    if agent in AGENTS:
+        return f"C{AGENTS.index(agent)}"
+    return f"C{len(AGENTS) + sum(map(ord, agent)) % 6}"
+
+
+def aggregate(
+    curves: Sequence[tuple[np.ndarray, np.ndarray]],
+    *,
+    interpolate: bool = True,
+    points: int = GRID_POINTS,
+    smoothing: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Mean and std over seeds of curves ``(x, y)`` on a common grid.
+
+    With ``interpolate`` the grid is ``points`` steps evenly spaced from the
+    earliest first x to the last x every seed reached, each seed linearly
+    interpolated onto it; otherwise the seeds must share their x values (as
+    trainings and checkpoints do) and the grid is those values, kept only where
+    every seed has one. ``smoothing`` > 0 applies a Gaussian filter of that
+    standard deviation (in grid points) to the mean and the std.
+    """
+    curves = [(np.asarray(x, float), np.asarray(y, float)) for x, y in curves]
+    curves = [(x[np.isfinite(y)], y[np.isfinite(y)]) for x, y in curves]
+    curves = [(x, y) for x, y in curves if x.size]
+    if not curves:
+        return None
+    if interpolate:
+        low = min(x[0] for x, _ in curves)
+        high = min(x[-1] for x, _ in curves)
+        grid = np.array([high]) if high <= low else np.linspace(low, high, points)
+        values = np.stack([np.interp(grid, x, y) for x, y in curves])
+    else:
+        grid = curves[0][0]
+        for x, _ in curves[1:]:
+            grid = np.intersect1d(grid, x)
+        if grid.size == 0:
+            return None
+        values = np.stack([np.array([y[np.flatnonzero(x == g)[-1]] for g in grid]) for x, y in curves])
+    mean, std = values.mean(axis=0), values.std(axis=0)
+    if smoothing > 0 and grid.size > 1:
+        mean = gaussian_filter1d(mean, smoothing, mode="nearest")
+        std = gaussian_filter1d(std, smoothing, mode="nearest")
+    return grid, mean, std
+
+
+def _x_of(run: RunRecord, train_steps: np.ndarray, x_axis: str) -> np.ndarray:
+    return np.asarray(train_steps, float) if x_axis == "train" else run.total_steps_at(train_steps)
+
+
+def _new_figure(title: str, xlabel: str, ylabel: str) -> Figure:
+    figure = Figure(figsize=(7.0, 4.2), layout="constrained")
+    ax = figure.subplots()
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    return figure
+
+
+def _draw_curve(ax, curve: Curve, color: str) -> None:
+    if curve.reference:
+        ax.plot(curve.x, curve.mean, linestyle="--", color=color, linewidth=1.2, label=curve.label)
+        return
+    ax.plot(curve.x, curve.mean, color=color, linewidth=1.8, label=curve.label)
+    if curve.num_seeds > 1:
+        ax.fill_between(curve.x, curve.mean - curve.std, curve.mean + curve.std, color=color, alpha=0.2, linewidth=0)
+
+
+def _finish_legend(ax) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize="small")
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def plot_training_return(
+    task: str,
+    runs_by_agent: dict[str, list[RunRecord]],
+    x_axis: str = "train",
+    reference: ReferenceRuns | None = None,
+    smoothing: float = DEFAULT_SMOOTHING,
+) -> PlotResult | None:
+    """Episode return vs steps per agent (mean ± std over seeds, smoothed), thesis curves dashed."""
+    figure = _new_figure(f"{task}: training return (mean ± std over seeds)", X_LABELS[x_axis], "episode return")
+    ax = figure.axes[0]
+    result = PlotResult(f"{task}_training_return", task, "training_return", figure)
+    x_max = 0.0
+    for agent in agent_order(runs_by_agent):
+        column = "env_step" if x_axis == "train" else "total_env_steps"
+        seeds = [(r.results()[column], r.results()["episode_reward"]) for r in runs_by_agent[agent]]
+        summary = aggregate(seeds, smoothing=smoothing)
+        if summary is None:
+            continue
+        curve = Curve(agent, *summary, num_seeds=sum(x.size > 0 for x, _ in seeds))
+        result.curves.append(curve)
+        _draw_curve(ax, curve, agent_color(agent))
+        x_max = max(x_max, float(curve.x[-1]))
+    if not result.curves:
+        return None
+    if reference is not None:
+        for agent in agent_order(runs_by_agent):
+            if agent not in THESIS_AGENT_NAMES:
+                continue
+            seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in reference.returns(task, agent)]
+            summary = aggregate(seeds, smoothing=smoothing)
+            if summary is None:
+                continue
+            curve = Curve(f"thesis: {agent}", *summary, num_seeds=len(seeds), reference=True)
+            result.curves.append(curve)
+            _draw_curve(ax, curve, agent_color(agent))
+        if x_axis == "total" and any(c.reference for c in result.curves):
+            ax.annotate("thesis curves: training steps (its D_unc steps were not logged)",
+                        xy=(0.01, 0.01), xycoords="axes fraction", fontsize="x-small", alpha=0.7)
+    _finish_legend(ax)
+    return result
+
+
+def plot_epsilon(
+    task: str,
+    runs_by_agent: dict[str, list[RunRecord]],
+    x_axis: str = "train",
+    reference: ReferenceRuns | None = None,
+) -> PlotResult | None:
+    """eps (eq. 3.2) after every model training, per exploration agent."""
+    figure = _new_figure(f"{task}: exploration weight epsilon", X_LABELS[x_axis], "epsilon (eq. 3.2)")
+    ax = figure.axes[0]
+    result = PlotResult(f"{task}_epsilon", task, "epsilon", figure)
+    agents = [a for a in agent_order(runs_by_agent) if a in EXPLORATION_AGENTS]
+    x_max = 0.0
+    for agent in agents:
+        seeds = []
+        for run in runs_by_agent[agent]:
+            unc = run.uncertainty()
+            seeds.append((_x_of(run, unc["env_step"], x_axis), unc["epsilon"]))
+        summary = aggregate(seeds, interpolate=x_axis == "total")
+        if summary is None:
+            continue
+        curve = Curve(agent, *summary, num_seeds=sum(x.size > 0 for x, _ in seeds))
+        result.curves.append(curve)
+        _draw_curve(ax, curve, agent_color(agent))
+        x_max = max(x_max, float(curve.x[-1]))
+    if not result.curves:
+        return None
+    if reference is not None:
+        for agent in agents:
+            seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in reference.epsilon(task, agent)]
+            summary = aggregate(seeds, interpolate=False)
+            if summary is None:
+                continue
+            curve = Curve(f"thesis: {agent}", *summary, num_seeds=len(seeds), reference=True)
+            result.curves.append(curve)
+            _draw_curve(ax, curve, agent_color(agent))
+    ax.set_ylim(-0.03, 1.03)
+    _finish_legend(ax)
+    return result
+
+
+def plot_model_uncertainty(
+    task: str, runs_by_agent: dict[str, list[RunRecord]], x_axis: str = "train"
+) -> PlotResult | None:
+    """Eq. 3.4 on the fixed random-policy dataset at every checkpoint, per agent."""
+    figure = _new_figure(f"{task}: model uncertainty on random-policy data",
+                         X_LABELS[x_axis].replace("steps", "steps at the checkpoint"),
+                         "model uncertainty (eq. 3.4)")
+    ax = figure.axes[0]
+    result = PlotResult(f"{task}_model_uncertainty", task, "model_uncertainty", figure)
+    for agent in agent_order(runs_by_agent):
+        seeds = []
+        for run in runs_by_agent[agent]:
+            data = run.checkpoint_uncertainty()
+            if data["checkpoint"].size:
+                seeds.append((_x_of(run, data["checkpoint"], x_axis), data["model_uncertainty"]))
+        summary = aggregate(seeds, interpolate=x_axis == "total")
+        if summary is None:
+            continue
+        curve = Curve(agent, *summary, num_seeds=len(seeds))
+        result.curves.append(curve)
+        _draw_curve(ax, curve, agent_color(agent))
+        ax.plot(curve.x, curve.mean, "o", color=agent_color(agent), markersize=3)
+    if not result.curves:
+        return None
+    if all(np.all(c.mean > 0) for c in result.curves):
+        ax.set_yscale("log")
+    _finish_legend(ax)
+    return result
+
+
+def _evaluation_means(run: RunRecord) -> dict[tuple[int, str], float]:
+    """(checkpoint, variant) -> mean return over the evaluation episodes of one run."""
+    sums: dict[tuple[int, str], list[float]] = {}
+    for row in run.evaluation_rows():
+        try:
+            key = (int(row["checkpoint"]), row["task_variant"])
+            sums.setdefault(key, []).append(float(row["return"]))
+        except (TypeError, ValueError):
+            continue
+    return {key: float(np.mean(values)) for key, values in sums.items()}
+
+
+def _draw_bars(ax, groups: list[str], bars: list[Bar], agents: list[str]) -> None:
+    width = 0.8 / max(1, len(agents))
+    for i, agent in enumerate(agents):
+        mine = [b for b in bars if b.label == agent]
+        if not mine:
+            continue
+        positions = [groups.index(b.group) - 0.4 + width * (i + 0.5) for b in mine]
+        ax.bar(positions, [b.mean for b in mine], width, yerr=[b.std for b in mine], capsize=3,
+               color=agent_color(agent), label=agent)
+    ax.set_xticks(range(len(groups)))
+
+
+def _bars_from(values: dict[str, dict[str, list[float]]], groups: list[str], agents: list[str]) -> list[Bar]:
+    bars = []
+    for agent in agents:
+        for group in groups:
+            seeds = values.get(agent, {}).get(group, [])
+            if seeds:
+                bars.append(Bar(group, agent, float(np.mean(seeds)), float(np.std(seeds)), len(seeds)))
+    return bars
+
+
+def plot_checkpoint_evaluation(
+    task: str, runs_by_agent: dict[str, list[RunRecord]], x_axis: str = "train"
+) -> PlotResult | None:
+    """Grouped bars: per checkpoint, each agent's evaluation return (no exploration) over seeds."""
+    values: dict[str, dict[str, list[float]]] = {}
+    totals: dict[int, list[float]] = {}
+    for agent, runs in runs_by_agent.items():
+        for run in runs:
+            for (step, variant), mean in _evaluation_means(run).items():
+                if variant == DEFAULT_VARIANT:
+                    values.setdefault(agent, {}).setdefault(str(step), []).append(mean)
+                    totals.setdefault(step, []).append(float(run.total_steps_at(np.array([step]))[0]))
+    if not values:
+        return None
+    steps = sorted(totals)
+    groups = [str(s) for s in steps]
+    agents = agent_order(values)
+    figure = _new_figure(f"{task}: checkpoint evaluation without exploration",
+                         "checkpoint (training environment steps)", "evaluation return (mean ± std over seeds)")
+    ax = figure.axes[0]
+    result = PlotResult(f"{task}_checkpoint_evaluation", task, "checkpoint_evaluation", figure)
+    result.bars = _bars_from(values, groups, agents)
+    _draw_bars(ax, groups, result.bars, agents)
+    if x_axis == "total":
+        ax.set_xticklabels([f"{s}\n({np.mean(totals[s]):.0f} in all)" for s in steps])
+        ax.set_xlabel("checkpoint: training steps (all environment steps)")
+    else:
+        ax.set_xticklabels(groups)
+    _finish_legend(ax)
+    return result
+
+
+def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotResult | None:
+    """Grouped bars: per reward variant, each agent's return with its last evaluated checkpoint."""
+    values: dict[str, dict[str, list[float]]] = {}
+    for agent, runs in runs_by_agent.items():
+        for run in runs:
+            latest: dict[str, tuple[int, float]] = {}
+            for (step, variant), mean in _evaluation_means(run).items():
+                if variant != DEFAULT_VARIANT and step >= latest.get(variant, (-1, 0.0))[0]:
+                    latest[variant] = (step, mean)
+            for variant, (_, mean) in latest.items():
+                values.setdefault(agent, {}).setdefault(variant, []).append(mean)
+    if not values:
+        return None
+    groups = sorted({v for per_agent in values.values() for v in per_agent})
+    agents = agent_order(values)
+    figure = _new_figure(f"{task}: transfer to other rewards (last evaluated checkpoint)",
+                         "reward variant", "evaluation return (mean ± std over seeds)")
+    ax = figure.axes[0]
+    result = PlotResult(f"{task}_transfer", task, "transfer", figure)
+    result.bars = _bars_from(values, groups, agents)
+    _draw_bars(ax, groups, result.bars, agents)
+    ax.set_xticklabels(groups)
+    _finish_legend(ax)
+    return result
+
+
+def make_figures(
+    runs: Sequence[RunRecord],
+    x_axis: str = "train",
+    reference: ReferenceRuns | None = None,
+    smoothing: float = DEFAULT_SMOOTHING,
+) -> list[PlotResult]:
+    """Every figure the runs have data for, task by task."""
+    figures = []
+    for task, runs_by_agent in sorted(group_runs(runs).items()):
+        for made in (
+            plot_training_return(task, runs_by_agent, x_axis, reference, smoothing),
+            plot_epsilon(task, runs_by_agent, x_axis, reference),
+            plot_model_uncertainty(task, runs_by_agent, x_axis),
+            plot_checkpoint_evaluation(task, runs_by_agent, x_axis),
+            plot_transfer(task, runs_by_agent),
+        ):
+            if made is not None:
+                figures.append(made)
+    return figures

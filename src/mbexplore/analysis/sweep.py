@@ -1,0 +1,403 @@
+"""Sweeps: a grid of tasks x agents x seeds under ``RUN_ROOT/<task>/<agent>/seed_<n>``.
+
+Each cell is an ordinary run directory. A sweep started again picks up
+where it stopped: finished runs are skipped (``status.json``), unfinished ones
+resume from their last checkpoint (:func:`mbexplore.runner.api.resume_run`,
+which reproduces the uninterrupted run exactly), missing ones start. A run
+that exists keeps its own ``config.yaml``; the sweep warns when it differs
+from what the sweep would have started.
+
+Two backends run the cells:
+
+* ``local``: a :class:`concurrent.futures.ProcessPoolExecutor` (spawn context),
+  ``workers`` runs at a time, each with ``cores // workers`` torch threads;
+* ``ray``: every run a Ray task with ``num_cpus`` / ``num_gpus``; a task that
+  fails (a lost node, an exception) is retried by Ray and resumes from its
+  checkpoint, so the run root must be on storage every node sees. Without an
+  address a private Ray instance is started on 127.0.0.1 only.
+
+While runs go on, the main process prints a table of every run's progress,
+read from each run's ``status.json`` and ``results.csv``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from mbexplore.analysis.runs import AnalysisError
+from mbexplore.config import AGENTS, ConfigError, ExperimentConfig, load_config, load_run_config, validate
+from mbexplore.runner.run_dir import RunDirectory
+
+RAY_INSTALL_HINT = "--backend ray needs Ray, which is not installed: pip install 'mbexplore[ray]' (or pip install 'ray>=2.40')"
+
+
+@dataclass(frozen=True)
+class SweepJob:
+    """One cell of the grid; plain data, so it pickles to a worker process or a Ray task."""
+
+    task: str
+    agent: str
+    seed: int
+    run_dir: str
+    config: dict  # the validated ExperimentConfig, as JSON-ready data
+    threads: int = 1
+
+    @property
+    def label(self) -> str:
+        return f"{self.task}/{self.agent}/seed_{self.seed}"
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.config["train"]["num_steps"])
+
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def default_workers(cores: int | None = None) -> int:
+    """Runs at a time on this machine: half its cores (planning and training each like 2 threads)."""
+    return max(1, (cores or available_cores()) // 2)
+
+
+def execute_job(job: SweepJob) -> dict[str, Any]:
+    """Run one cell to its end: skip it when finished, resume it when started, else start it.
+
+    Runs in a worker process or a Ray task; returns a summary of plain data.
+    """
+    import torch
+
+    from mbexplore.runner.api import resume_run, start_run
+
+    torch.set_num_threads(max(1, int(job.threads)))
+    directory = RunDirectory(job.run_dir)
+    if directory.is_finished():
+        status = directory.status()
+        return {"outcome": "skipped", "env_step": status.get("env_step"), "episodes": status.get("episodes")}
+    if directory.config_path.is_file():
+        run = resume_run(directory.path)
+        outcome, resumed_at = "resumed", run.env_step
+    else:
+        run = start_run(validate(job.config), directory.path)
+        outcome, resumed_at = "started", 0
+    summary = run.run(progress=False)
+    return {
+        "outcome": outcome,
+        "resumed_at": resumed_at,
+        "env_step": summary.env_steps,
+        "episodes": summary.episodes,
+        "best_return": summary.best_return,
+        "last_return": summary.last_return,
+        "wall_time_s": summary.wall_time_s,
+    }
+
+
+# ----------------------------------------------------------------------------- planning
+
+
+def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:
+    flat = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def config_differences(existing: ExperimentConfig, requested: ExperimentConfig) -> list[str]:
+    """Dotted keys whose values differ between two configs."""
+    a, b = _flatten(existing.model_dump(mode="json")), _flatten(requested.model_dump(mode="json"))
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
+def parse_seeds(items: Sequence[str]) -> list[int]:
+    seeds = []
+    for item in items:
+        try:
+            seed = int(item)
+        except ValueError:
+            seed = -1
+        if seed < 0:
+            raise AnalysisError(f"invalid seed '{item}' (seeds are integers >= 0)")
+        if seed not in seeds:
+            seeds.append(seed)
+    return seeds
+
+
+def plan_sweep(
+    tasks: Sequence[str],
+    agents: Sequence[str],
+    seeds: Sequence[int],
+    out: str | Path,
+    *,
+    preset: str = "thesis",
+    steps: int | None = None,
+    overrides: Sequence[str] = (),
+    threads: int = 1,
+    warn: Callable[[str], None] | None = None,
+) -> list[SweepJob]:
+    """Validate the whole grid (every config, every existing run directory) and list its jobs.
+
+    Raises :class:`AnalysisError` before anything is started or written.
+    """
+    from mbexplore.tasks import TASKS
+
+    if not tasks or not agents or not seeds:
+        raise AnalysisError("a sweep needs at least one each of --tasks, --agents and --seeds")
+    for task in tasks:
+        if task not in TASKS:
+            raise AnalysisError(f"unknown task '{task}' (allowed: {', '.join(TASKS)})")
+    for agent in agents:
+        if agent not in AGENTS:
+            raise AnalysisError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
+    root = Path(out).resolve()
+    extra = ([f"train.num_steps={steps}"] if steps is not None else []) + list(overrides)
+    jobs = []
+    for task in dict.fromkeys(tasks):
+        for agent in dict.fromkeys(agents):
+            for seed in dict.fromkeys(seeds):
+                try:
+                    config = load_config(task, agent, preset=preset, overrides=[f"seed={seed}", *extra],
+                                         known_tasks=list(TASKS))
+                except ConfigError as err:
+                    raise AnalysisError(str(err)) from None
+                run_dir = root / task / agent / f"seed_{seed}"
+                _check_existing(run_dir, config, warn)
+                jobs.append(SweepJob(task, agent, seed, str(run_dir), config.model_dump(mode="json"), threads))
+    return jobs
+
+
+def _check_existing(run_dir: Path, config: ExperimentConfig, warn: Callable[[str], None] | None) -> None:
+    directory = RunDirectory(run_dir)
+    if directory.config_path.is_file():
+        try:
+            existing = load_run_config(directory.config_path)
+        except ConfigError as err:
+            raise AnalysisError(f"{directory.config_path}: {err}") from None
+        differs = config_differences(existing, config)
+        if differs and warn is not None:
+            state = "finished" if directory.is_finished() else "unfinished"
+            warn(f"{run_dir}: the {state} run there keeps its own config.yaml, which differs from the sweep's in "
+                 f"{', '.join(differs)}")
+    elif run_dir.is_dir() and any(run_dir.iterdir()):
+        raise AnalysisError(f"{run_dir} holds files but no run (no config.yaml); remove them or choose another --out")
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+def _last_result(path: Path) -> tuple[int | None, float | None]:
+    """(env_step, episode_reward) of the last complete row of a results.csv, read from its tail."""
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(0, os.SEEK_END)
+            size = handle.tell()
+            handle.seek(max(0, size - 4096))
+            tail = handle.read().decode(errors="replace")
+    except OSError:
+        return None, None
+    lines = tail.split("\n")
+    complete = lines[:-1]  # a last line without its newline may be half-written
+    for line in reversed(complete):
+        cells = line.split(",")
+        if len(cells) >= 3 and cells[0] != "env_step":
+            try:
+                return int(cells[0]), float(cells[2])
+            except ValueError:
+                continue
+    return None, None
+
+
+@dataclass
+class RunProgress:
+    job: SweepJob
+    state: str = "queued"  # queued, running, finished, skipped, failed
+    env_step: int = 0
+    last_return: float | None = None
+    error: str | None = None
+
+
+@dataclass
+class ProgressTable:
+    """The live table of a sweep: one line per run, redrawn in place on a terminal."""
+
+    jobs: Sequence[SweepJob]
+    stream: TextIO = field(default_factory=lambda: sys.stdout)
+    started_at: float = field(default_factory=time.time)
+    rows: dict[str, RunProgress] = field(init=False)
+    _drawn_lines: int = field(default=0, init=False)
+    _last_key: tuple | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        self.rows = {job.run_dir: RunProgress(job) for job in self.jobs}
+        for row in self.rows.values():
+            if RunDirectory(row.job.run_dir).is_finished():
+                row.state = "skipped"
+                row.env_step = int(RunDirectory(row.job.run_dir).status().get("env_step") or 0)
+
+    def poll(self) -> None:
+        """Read every unfinished run's progress from its files."""
+        for row in self.rows.values():
+            if row.state in ("finished", "skipped", "failed"):
+                continue
+            directory = RunDirectory(row.job.run_dir)
+            status = directory.status()
+            step = int(status.get("env_step") or 0)
+            result_step, result_return = _last_result(directory.path / "results.csv")
+            if result_step is not None:
+                step = max(step, result_step)
+                row.last_return = result_return
+            row.env_step = step
+            try:
+                touched = directory.status_path.stat().st_mtime >= self.started_at - 1
+            except OSError:
+                touched = False
+            if touched:
+                row.state = "running"
+
+    def finish(self, job: SweepJob, outcome: dict | None, error: BaseException | None = None) -> None:
+        row = self.rows[job.run_dir]
+        if error is not None:
+            row.state, row.error = "failed", _one_line(error)
+            return
+        row.state = "skipped" if outcome.get("outcome") == "skipped" else "finished"
+        row.env_step = int(outcome.get("env_step") or row.env_step)
+        if outcome.get("last_return") is not None:
+            row.last_return = outcome["last_return"]
+
+    def lines(self) -> list[str]:
+        width = max(len("run"), *(len(r.job.label) for r in self.rows.values()))
+        out = [f"{'run':<{width}}  {'state':<8}  {'steps':>19}  {'last return':>11}"]
+        for row in self.rows.values():
+            total = row.job.num_steps
+            percent = 100.0 * row.env_step / total if total else 0.0
+            steps = f"{row.env_step}/{total} ({percent:3.0f}%)"
+            ret = "-" if row.last_return is None else f"{row.last_return:.1f}"
+            out.append(f"{row.job.label:<{width}}  {row.state:<8}  {steps:>19}  {ret:>11}")
+        counts = {s: sum(r.state == s for r in self.rows.values()) for s in ("finished", "skipped", "failed", "running", "queued")}
+        out.append(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f"; {time.time() - self.started_at:.0f} s")
+        return out
+
+    def draw(self, force: bool = False) -> None:
+        """Redraw in place on a terminal; elsewhere print the table when a run's state changes."""
+        lines = self.lines()
+        if self.stream.isatty():
+            if self._drawn_lines:
+                self.stream.write(f"\x1b[{self._drawn_lines}F\x1b[J")
+            self.stream.write("\n".join(lines) + "\n")
+            self._drawn_lines = len(lines)
+        else:
+            key = tuple((r.state, r.env_step if r.state != "running" else None) for r in self.rows.values())
+            if force or key != self._last_key:
+                self.stream.write("\n".join(lines) + "\n\n")
+                self._last_key = key
+        self.stream.flush()
+
+    @property
+    def failures(self) -> list[RunProgress]:
+        return [r for r in self.rows.values() if r.state == "failed"]
+
+
+def _one_line(error: BaseException) -> str:
+    cause = getattr(error, "cause", None) or error  # a RayTaskError carries the task's exception
+    text = str(cause).strip().splitlines()
+    return f"{type(cause).__name__}: {text[-1] if text else ''}"
+
+
+# ----------------------------------------------------------------------------- backends
+
+
+def run_local(jobs: Sequence[SweepJob], workers: int, table: ProgressTable, refresh: float = 2.0) -> None:
+    """Every job in a spawn-context process pool of ``workers`` processes."""
+    pending_jobs = [j for j in jobs if table.rows[j.run_dir].state != "skipped"]
+    if not pending_jobs:
+        table.draw()
+        return
+    context = multiprocessing.get_context("spawn")
+    executor = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    try:
+        futures = {executor.submit(execute_job, job): job for job in pending_jobs}
+        waiting = set(futures)
+        while waiting:
+            done, waiting = concurrent.futures.wait(waiting, timeout=refresh)
+            for future in done:
+                error = future.exception()
+                table.finish(futures[future], None if error else future.result(), error)
+            table.poll()
+            table.draw()
+    except BaseException:
+        executor.shutdown(wait=False, cancel_futures=True)
+        raise
+    executor.shutdown(wait=True)
+    table.draw()
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise AnalysisError(RAY_INSTALL_HINT) from None
+    return ray
+
+
+def run_ray(
+    jobs: Sequence[SweepJob],
+    table: ProgressTable,
+    *,
+    address: str | None = None,
+    cpus_per_run: float = 1.0,
+    gpus_per_run: float = 0.0,
+    max_retries: int = 3,
+    refresh: float = 2.0,
+) -> None:
+    """Every job a Ray task, retried (from its checkpoint) on failure.
+
+    Uses the Ray connection of this process if there is one; else connects to
+    ``address`` (``auto`` or ``host:port``); else starts a Ray instance bound
+    to 127.0.0.1, shut down again at the end.
+    """
+    ray = import_ray()
+    started_here = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False)
+        started_here = True
+    try:
+        remote = ray.remote(execute_job).options(
+            num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=max_retries, retry_exceptions=True
+        )
+        refs = {}
+        for job in jobs:
+            if table.rows[job.run_dir].state == "skipped":
+                continue
+            threaded = SweepJob(job.task, job.agent, job.seed, job.run_dir, job.config, max(1, int(cpus_per_run)))
+            refs[remote.remote(threaded)] = job
+        waiting = list(refs)
+        while waiting:
+            done, waiting = ray.wait(waiting, num_returns=len(waiting), timeout=refresh)
+            for ref in done:
+                try:
+                    table.finish(refs[ref], ray.get(ref))
+                except Exception as err:  # the task's exception after its retries
+                    table.finish(refs[ref], None, err)
+            table.poll()
+            table.draw()
+        table.draw()
+    finally:
+        if started_here:
+            ray.shutdown()
