@@ -178,6 +178,16 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def _report_command(args) -> str:
+    """The command that makes this report again, from the parsed arguments (however it was called)."""
+    words = ["mbexplore", "report", str(args.root), "--out", str(args.out), "--x", args.x]
+    if args.no_reference:
+        words.append("--no-reference")
+    elif args.reference_dir:
+        words += ["--reference-dir", str(args.reference_dir)]
+    return shlex.join(words)
+
+
 def cmd_report(args) -> int:
     """One self-contained HTML report: figures, tables at the thesis's marks, configs."""
     from mbexplore.analysis.report import build_report, write_report
@@ -191,7 +201,7 @@ def cmd_report(args) -> int:
         runs = discover_runs(args.root)
     except AnalysisError as err:
         return _fail(str(err))
-    command = getattr(args, "command_line", None) or shlex.join(["mbexplore", *sys.argv[1:]])
+    command = _report_command(args)
     report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference)
     write_report(report, out)
     _say(args, f"wrote {out} ({len(report.figures)} figures, {len(runs)} runs)")

@@ -1,0 +1,147 @@
+"""`mbexplore evaluate` and `mbexplore uncertainty` on a real tiny cart-pole run."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import shutil
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from mbexplore.analysis.evaluate import episode_seeds, load_checkpoint_model, run_episodes
+from mbexplore.analysis.runs import CHECKPOINT_UNCERTAINTY_COLUMNS, EVALUATION_COLUMNS
+from mbexplore.cli import main
+from mbexplore.config import load_run_config
+from mbexplore.runner.build import build_model, seeded_generator
+from mbexplore.tasks import get_task
+from mbexplore.tasks.cartpole import cartpole_reward
+
+FAST_PLANNER = ["planner.population_size=20", "planner.num_iterations=1", "planner.horizon=5"]
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A 260-step PETS run with model checkpoints at 200 and 260 (in <root>/cartpole/pets/seed_0)."""
+    from conftest import run_cli
+
+    root = tmp_path_factory.mktemp("evaluate") / "runs"
+    run = root / "cartpole" / "pets" / "seed_0"
+    result = run_cli("train", "cartpole", "--preset", "tiny", "--steps", "260", "--quiet", "--out", str(run),
+                     "train.freq_model_checkpoint=100", "planner.population_size=30", "planner.num_particles=5")
+    assert result.returncode == 0, result.stderr
+    return run
+
+
+def read_rows(path):
+    with open(path) as handle:
+        reader = csv.DictReader(handle)
+        return reader.fieldnames, list(reader)
+
+
+@pytest.mark.slow
+def test_evaluate_writes_reproducible_rows_per_checkpoint(trained_run, capsys):
+    args = ["evaluate", str(trained_run), "--checkpoint", "all", "--episodes", "1", "--quiet", *FAST_PLANNER]
+    assert main(args) == 0
+    columns, rows = read_rows(trained_run / "evaluation.csv")
+    assert tuple(columns) == EVALUATION_COLUMNS
+    assert [(r["checkpoint"], r["task_variant"], r["episode"]) for r in rows] == [("200", "default", "0"), ("260", "default", "0")]
+    assert all(int(r["eval_seed"]) == episode_seeds(0, 0)[0] for r in rows)  # the same start for every checkpoint
+    assert all(1 <= float(r["return"]) <= 200 for r in rows)
+
+    # Again, final checkpoint only: the same number, and its rows replaced rather than added.
+    assert main(["evaluate", str(trained_run), "--episodes", "1", "--quiet", *FAST_PLANNER]) == 0
+    _, again = read_rows(trained_run / "evaluation.csv")
+    assert again == rows
+
+
+@pytest.mark.slow
+def test_a_variant_without_its_own_environment_is_scored_with_its_torch_reward(trained_run):
+    """Power-of-two scaling changes no CEM ranking, so the same episode is planned: its return doubles."""
+    config = load_run_config(trained_run / "config.yaml")
+    config.planner.population_size, config.planner.num_iterations, config.planner.horizon = 20, 1, 5
+    base = get_task("cartpole", config.train.trial_length)
+    double = lambda a, s: 2.0 * cartpole_reward(a, s)  # noqa: E731
+    task = dataclasses.replace(base, reward_variants={"same": cartpole_reward, "double": double})
+    # The checkpoint after the first training: a weak model, short episodes, a quick test.
+    model = load_checkpoint_model(config, task, trained_run / "checkpoints" / "model_00000200.pt", torch.device("cpu"))
+    default = run_episodes(config, task, model, "default", 1, seed=3)[0]
+    same = run_episodes(config, task, model, "same", 1, seed=3)[0]
+    doubled = run_episodes(config, task, model, "double", 1, seed=3)[0]
+    assert same.episode_return == default.episode_return  # the torch reward on real transitions is the env's
+    assert doubled.episode_return == 2 * default.episode_return and doubled.length == default.length
+
+    # A task with an environment for the variant is paid by that environment.
+    with_env = dataclasses.replace(
+        task, make_variant_env=lambda variant: gym.wrappers.TransformReward(base.make_env(), lambda r: 3.0 * r))
+    tripled = run_episodes(config, with_env, model, "double", 1, seed=3)[0]
+    assert tripled.episode_return == 3 * default.episode_return
+
+
+@pytest.mark.parametrize(
+    ("extra", "fragment"),
+    [
+        (["--checkpoint", "999"], "no checkpoint at step 999 (allowed: 200, 260, all, final)"),
+        (["--checkpoint", "last"], "is not a step, 'all' or 'final'"),
+        (["--task", "backwards"], "unknown task variant 'backwards' for cartpole (allowed: default, all)"),
+        (["dynamics.hidden_size=3"], "cannot apply to a checkpoint evaluation"),
+        (["planner.horizon=0"], "planner.horizon"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+    ],
+)
+def test_evaluate_bad_input_is_one_line_and_writes_nothing(trained_run, tmp_path, capsys, extra, fragment):
+    run = tmp_path / "copy"
+    shutil.copytree(trained_run, run, ignore=shutil.ignore_patterns("evaluation.csv", "checkpoint_uncertainty.csv"))
+    assert main(["evaluate", str(run), *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0], err
+    assert not (run / "evaluation.csv").exists()
+
+
+def test_evaluate_a_folder_that_is_no_run(tmp_path, capsys):
+    assert main(["evaluate", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a run directory" in err[0]
+
+
+def test_uncertainty_scores_every_checkpoint_on_one_shared_dataset(trained_run, tmp_path, capsys):
+    root = trained_run.parents[2]
+    other = root / "cartpole" / "explore-random" / "seed_0"  # a second run of the task (a copy will do)
+    if not other.exists():
+        shutil.copytree(trained_run, other)
+    assert main(["uncertainty", str(trained_run), "--quiet"]) == 0
+    data_file = root / "_uncertainty_data" / "cartpole.npz"
+    assert data_file.is_file()
+    first_mtime = data_file.stat().st_mtime_ns
+    columns, rows = read_rows(trained_run / "checkpoint_uncertainty.csv")
+    assert tuple(columns) == CHECKPOINT_UNCERTAINTY_COLUMNS
+    assert [r["checkpoint"] for r in rows] == ["200", "260"]
+
+    # Independently: eq. 3.4 = the mean eq. 3.1 disagreement of the checkpoint's model on the dataset.
+    config = load_run_config(trained_run / "config.yaml")
+    task = get_task("cartpole", config.train.trial_length)
+    with np.load(data_file) as data:
+        obs, action = torch.as_tensor(data["obs"]), torch.as_tensor(data["action"])
+    assert int(rows[0]["dataset_size"]) == len(obs) > 0
+    for row in rows:
+        model = build_model(config, task, torch.device("cpu"), seeded_generator(np.random.SeedSequence(1), torch.device("cpu")))
+        model.load_state_dict(torch.load(trained_run / "checkpoints" / f"model_{int(row['checkpoint']):08d}.pt")["model"])
+        with torch.no_grad():
+            members = model.predict_all_members(obs, action)[0]  # (B, N, O)
+        expected = members.var(dim=0, unbiased=True).mean(dim=-1).double().mean()
+        assert float(row["model_uncertainty"]) == pytest.approx(float(expected), rel=1e-6)
+    assert float(rows[1]["model_uncertainty"]) != float(rows[0]["model_uncertainty"])
+
+    # A later call, on both runs: the same dataset is reused, so the same model scores the same.
+    assert main(["uncertainty", str(trained_run), str(other), "--quiet"]) == 0
+    assert data_file.stat().st_mtime_ns == first_mtime
+    _, rows_other = read_rows(other / "checkpoint_uncertainty.csv")
+    assert rows_other == rows
+
+
+def test_uncertainty_bad_input(tmp_path, capsys):
+    assert main(["uncertainty", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a run directory" in err[0]

@@ -1,0 +1,164 @@
+"""`mbexplore plot`: the figure set on synthetic run directories, read back from the figures' data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_analysis_support import (
+    CHECKPOINTS,
+    SEEDS,
+    TRAININGS,
+    checkpoint_uncertainty_of,
+    epsilon_at,
+    evaluation_return,
+    make_run_root,
+)
+
+from mbexplore.analysis.plots import make_figures, plot_training_return
+from mbexplore.analysis.reference import ReferenceRuns, packaged_reference_dir
+from mbexplore.analysis.runs import discover_runs, group_runs
+from mbexplore.cli import main
+
+
+@pytest.fixture
+def run_root(tmp_path):
+    return make_run_root(tmp_path / "runs")
+
+
+@pytest.fixture
+def reference():
+    return ReferenceRuns(packaged_reference_dir())
+
+
+def figures_by_kind(figures):
+    return {f.kind: f for f in figures}
+
+
+def test_training_return_is_mean_and_std_over_seeds_with_thesis_curves(run_root, reference):
+    runs = discover_runs(run_root)
+    by_agent = group_runs(runs)["cartpole"]
+    result = plot_training_return("cartpole", by_agent, "train", reference, smoothing=0.0)
+    ax = result.axes
+    assert ax.get_xlabel() == "training environment steps" and ax.get_ylabel() == "episode return"
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert labels == ["pets", "explore-random", "thesis: pets", "thesis: explore-random"]
+    assert [line.get_linestyle() for line in ax.get_lines()] == ["-", "-", "--", "--"]
+
+    # Independently: each seed's (episode end, return) interpolated on the curve's grid.
+    pets = next(c for c in result.curves if c.label == "pets")
+    seeds = []
+    for seed in SEEDS["pets"]:
+        rows = np.genfromtxt(run_root / "cartpole" / "pets" / f"seed_{seed}" / "results.csv", delimiter=",", names=True)
+        seeds.append(np.interp(pets.x, rows["env_step"], rows["episode_reward"]))
+    assert pets.num_seeds == 4
+    np.testing.assert_allclose(pets.mean, np.mean(seeds, axis=0))
+    np.testing.assert_allclose(pets.std, np.std(seeds, axis=0))
+    assert pets.x[0] == 100 and pets.x[-1] == 1400
+
+    # The thesis's pets curve: its episode ends shifted by the 200-step random trial, cut at our last step.
+    thesis = next(c for c in result.curves if c.label == "thesis: pets")
+    first_ends = []
+    for seed in range(3):
+        rows = np.genfromtxt(packaged_reference_dir() / "cartpole" / "pets" / f"seed_{seed}" / "results.csv",
+                             delimiter=",", names=True)
+        first_ends.append(rows["env_step"][0] + 200)
+    assert thesis.reference and thesis.num_seeds == 3
+    assert thesis.x[0] == min(first_ends) and thesis.x[-1] <= 1400
+
+    smoothed = plot_training_return("cartpole", by_agent, "train", None, smoothing=3.0)
+    assert [line.get_label() for line in smoothed.axes.get_lines()] == ["pets", "explore-random"]
+    raw, smooth = pets.mean, smoothed.curves[0].mean
+    assert np.abs(np.diff(smooth)).max() < np.abs(np.diff(raw)).max()  # the Gaussian filter smooths
+
+
+def test_total_axis_includes_the_uncertainty_data_steps(run_root):
+    runs = discover_runs(run_root)
+    result = plot_training_return("cartpole", group_runs(runs)["cartpole"], "total", None, smoothing=0.0)
+    assert result.axes.get_xlabel() == "all environment steps (training + D_unc)"
+    curves = {c.label: c for c in result.curves}
+    assert curves["pets"].x[-1] == 1400
+    assert curves["explore-random"].x[-1] == 1400 + 120  # two D_unc collections of 60 steps
+
+
+def test_epsilon_uncertainty_and_bar_figures(run_root, reference):
+    figures = figures_by_kind(make_figures(discover_runs(run_root), "train", reference))
+    assert set(figures) == {"training_return", "epsilon", "model_uncertainty", "checkpoint_evaluation", "transfer"}
+
+    eps = figures["epsilon"]
+    assert [c.label for c in eps.curves] == ["explore-random", "thesis: explore-random"]  # only exploring agents
+    mine = eps.curves[0]
+    np.testing.assert_array_equal(mine.x, TRAININGS)
+    expected = [np.mean([epsilon_at(seed, s) for seed in SEEDS["explore-random"]]) for s in TRAININGS]
+    np.testing.assert_allclose(mine.mean, expected)
+    assert eps.axes.get_ylabel() == "epsilon (eq. 3.2)"
+    thesis = eps.curves[1]
+    assert thesis.mean[0] == 1.0 and np.all((thesis.mean >= 0) & (thesis.mean <= 1))
+
+    unc = figures["model_uncertainty"]
+    assert [c.label for c in unc.curves] == ["pets", "explore-random"]
+    for curve in unc.curves:
+        expected = [np.mean([checkpoint_uncertainty_of(curve.label, seed, s) for seed in SEEDS[curve.label]])
+                    for s in TRAININGS]
+        np.testing.assert_allclose(curve.mean, expected)
+    assert unc.axes.get_yscale() == "log"
+    assert unc.axes.get_ylabel() == "model uncertainty (eq. 3.4)"
+
+    bars = figures["checkpoint_evaluation"]
+    assert len(bars.bars) == 4 and len(bars.axes.patches) == 4  # 2 checkpoints x 2 agents
+    assert [t.get_text() for t in bars.axes.get_xticklabels()] == [str(s) for s in CHECKPOINTS]
+    assert bars.axes.get_xlabel() == "checkpoint (training environment steps)"
+    for bar in bars.bars:
+        per_seed = [np.mean([evaluation_return(bar.label, seed, int(bar.group), "default", e) for e in range(2)])
+                    for seed in SEEDS[bar.label]]
+        assert bar.mean == pytest.approx(np.mean(per_seed)) and bar.std == pytest.approx(np.std(per_seed))
+    heights = sorted(p.get_height() for p in bars.axes.patches)
+    assert heights == pytest.approx(sorted(b.mean for b in bars.bars))
+
+    transfer = figures["transfer"]
+    assert len(transfer.axes.patches) == 4  # variants v2, v4 x 2 agents
+    assert [t.get_text() for t in transfer.axes.get_xticklabels()] == ["v2", "v4"]
+    v2_pets = next(b for b in transfer.bars if b.group == "v2" and b.label == "pets")
+    expected = np.mean([np.mean([evaluation_return("pets", s, 1400, "v2", e) for e in range(2)]) for s in SEEDS["pets"]])
+    assert v2_pets.mean == pytest.approx(expected)  # the last checkpoint's, not the one at 600
+
+
+def test_figures_without_their_files_are_left_out(tmp_path):
+    root = make_run_root(tmp_path / "runs", evaluation=False, uncertainty=False)
+    kinds = {f.kind for f in make_figures(discover_runs(root), "train", None)}
+    assert kinds == {"training_return", "epsilon"}
+
+
+def test_plot_command_writes_png_and_pdf(run_root, tmp_path, capsys):
+    out = tmp_path / "figures"
+    assert main(["plot", str(run_root), "--out", str(out), "--x", "total", "--quiet"]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    kinds = ["checkpoint_evaluation", "epsilon", "model_uncertainty", "training_return", "transfer"]
+    assert names == sorted(f"cartpole_{k}.{ext}" for k in kinds for ext in ("png", "pdf"))
+    assert (out / "cartpole_training_return.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "cartpole_training_return.pdf").read_bytes()[:5] == b"%PDF-"
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["plot", "{missing}", "--out", "{out}"], "does not exist"),
+        (["plot", "{root}", "--out", "{out}", "--reference-dir", "{missing}"], "reference dir"),
+        (["plot", "{empty}", "--out", "{out}"], "no run directories under"),
+    ],
+)
+def test_plot_bad_input_is_one_line_and_writes_nothing(run_root, tmp_path, capsys, args, fragment):
+    (tmp_path / "empty").mkdir()
+    values = {"missing": str(tmp_path / "nope"), "out": str(tmp_path / "figs"), "root": str(run_root),
+              "empty": str(tmp_path / "empty")}
+    assert main([a.format(**values) for a in args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0]
+    assert not (tmp_path / "figs").exists()
+
+
+def test_plot_rejects_an_unknown_axis(run_root, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["plot", str(run_root), "--out", str(tmp_path / "figs"), "--x", "wall"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "invalid choice: 'wall'" in err[0] and "train" in err[0]
