@@ -220,8 +220,8 @@ class Reacher3DEnv(MujocoEnv):
 
     def __init__(self, **kwargs):
         self.goal = np.asarray(reacher_task.GOAL_MEAN, dtype=np.float64)
-        kwargs.setdefault("default_camera_config", {"distance": 2.2, "elevation": -30.0, "azimuth": 270.0,
-                                                    "lookat": np.array([0.0, 0.1, 0.0])})
+        kwargs.setdefault("default_camera_config", {"distance": 2.0, "elevation": -35.0, "azimuth": 135.0,
+                                                    "lookat": np.array([0.2, 0.1, -0.1])})
         # The path names the asset the model is derived from (see _initialize_simulation).
         super().__init__("pusher_v5.xml", 2, observation_space=_float32_box(17), **kwargs)
         self._ee_site = self.model.site("end_effector").id

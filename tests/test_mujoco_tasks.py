@@ -1,0 +1,332 @@
+"""The MuJoCo tasks: planning functions equal the environments, exact snapshots, FK, CLI smoke runs, video.
+
+Skipped as a whole where the ``mujoco`` extra is not installed
+(``tests/test_mujoco_optional.py`` covers that case).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+mujoco = pytest.importorskip("mujoco")
+
+from mbexplore.config import ConfigError, load_config  # noqa: E402
+from mbexplore.tasks import get_task  # noqa: E402
+
+TASKS = ("halfcheetah", "walker2d", "reacher")
+VARIANTS = ("halfcheetah:velocity_2", "halfcheetah:velocity_4", "halfcheetah:velocity_8",
+            "halfcheetah:velocity_2.5", "walker2d:backwards")
+SHAPES = {"halfcheetah": (18, 6), "walker2d": (17, 6), "reacher": (17, 7)}
+
+
+def _random_actions(env, rng):
+    return rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+
+
+def _planning_view(task, action, next_obs):
+    a, s = torch.as_tensor(action)[None], torch.as_tensor(next_obs)[None]
+    reward, terminated = task.reward_fn(a, s), task.termination_fn(a, s)
+    assert reward.shape == (1, 1) and terminated.shape == (1, 1) and terminated.dtype == torch.bool
+    return float(reward), bool(terminated)
+
+
+@pytest.mark.parametrize("name", TASKS + VARIANTS)
+def test_planning_reward_and_termination_equal_the_environment(name):
+    """200 random steps: the planner's torch reward and termination on (a, s') are what the env returned."""
+    task = get_task(name, 1000)
+    obs_dim, action_dim = SHAPES[name.partition(":")[0]]
+    assert (task.obs_dim, task.action_dim) == (obs_dim, action_dim)
+    env = task.make_env()
+    assert env.observation_space.shape == (obs_dim,) and env.action_space.shape == (action_dim,)
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    worst, terminations = 0.0, 0
+    for _ in range(200):
+        action = _random_actions(env, rng)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        assert next_obs.dtype == np.float32 and next_obs.shape == (obs_dim,)
+        planned_reward, planned_terminated = _planning_view(task, action, next_obs)
+        worst = max(worst, abs(planned_reward - reward))
+        assert planned_terminated == terminated
+        terminations += terminated
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    assert worst < 1e-5, worst
+    if name.startswith("walker2d"):
+        assert terminations > 0  # the termination check saw both outcomes
+
+
+def test_reward_variants_by_name():
+    cheetah = get_task("halfcheetah", 1000)
+    assert list(cheetah.reward_variants) == ["velocity_2", "velocity_4", "velocity_8"]
+    assert "velocity_3.25" in cheetah.reward_variants and "velocity_x" not in cheetah.reward_variants
+    s = torch.zeros(2, 18)
+    s[:, 0] = torch.tensor([4.0, 1.0])
+    a = torch.zeros(2, 6)
+    torch.testing.assert_close(cheetah.reward("velocity_4")(a, s), torch.tensor([[10.0], [10.0 * float(np.exp(-0.9))]]))
+    assert cheetah.reward() is cheetah.reward_fn
+    walker = get_task("walker2d", 1000)
+    s = torch.zeros(1, 17)
+    s[0, 8] = 2.0
+    assert float(walker.reward("backwards")(torch.ones(1, 6), s)) == pytest.approx(-2.0 + 1.0 - 0.006)
+    trained = get_task("walker2d:backwards", 1000)
+    assert trained.name == "walker2d:backwards" and trained.termination_fn is walker.termination_fn
+    for bad in ("halfcheetah:velocity_fast", "walker2d:sideways", "reacher:velocity_2"):
+        with pytest.raises(ConfigError, match="unknown reward variant"):
+            get_task(bad, 100)
+
+
+def test_halfcheetah_observation_and_model_input():
+    """obs = [root velocity over the step, qpos[1:], qvel]; the model sees sin/cos of the angle, not obs[0]."""
+    task = get_task("halfcheetah", 1000)
+    assert task.no_delta_dims == (0,) and task.model_input_obs_dim == 18
+    env = task.make_env()
+    obs, _ = env.reset(seed=0)
+    sim = env.unwrapped
+    assert obs[0] == 0.0
+    x_before = float(sim.data.qpos[0])
+    obs, *_ = env.step(np.full(6, 0.5, dtype=np.float32))
+    assert obs[0] == np.float32((sim.data.qpos[0] - x_before) / sim.dt)
+    np.testing.assert_array_equal(obs[1:9], sim.data.qpos[1:].astype(np.float32))
+    np.testing.assert_array_equal(obs[9:], sim.data.qvel.astype(np.float32))
+    features = task.obs_to_model_input(torch.as_tensor(obs)[None])[0]
+    torch.testing.assert_close(features[1:3], torch.tensor([np.sin(obs[2]), np.cos(obs[2])]))
+    torch.testing.assert_close(features[3:], torch.as_tensor(obs[3:]))
+    assert features[0] == obs[1]
+
+
+def test_halfcheetah_dynamics_are_gymnasiums(tmp_path, monkeypatch):
+    """Loading the asset without the deprecated settotalmass gives HalfCheetah-v5's exact dynamics."""
+    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo 4 logs the deprecation of the original asset to the cwd
+    reference = HalfCheetahEnv()
+    ours = get_task("halfcheetah", 1000).make_env().unwrapped
+    assert ours.model.stat.meaninertia == reference.model.stat.meaninertia
+    np.testing.assert_array_equal(ours.model.body_mass, reference.model.body_mass)
+    reference.reset(seed=0)
+    ours.reset(seed=0)
+    ours.set_state(reference.data.qpos.copy(), reference.data.qvel.copy())
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        action = rng.uniform(-1, 1, 6)
+        reference.step(action)
+        ours.step(action)
+    np.testing.assert_array_equal(ours.data.qpos, reference.data.qpos)
+
+
+def test_walker2d_is_gymnasiums_observation():
+    task = get_task("walker2d", 1000)
+    assert task.no_delta_dims == (0,)
+    env = task.make_env()
+    obs, _ = env.reset(seed=0)
+    sim = env.unwrapped
+    obs, *_ = env.step(np.zeros(6, dtype=np.float32))
+    expected = np.concatenate([sim.data.qpos[1:], np.clip(sim.data.qvel, -10, 10)]).astype(np.float32)
+    np.testing.assert_array_equal(obs, expected)
+
+
+def test_reacher_forward_kinematics_match_mujoco():
+    """The torch end effector equals MuJoCo's site position on random configurations (1e-5)."""
+    from mbexplore.tasks.reacher import end_effector
+
+    env = get_task("reacher", 150).make_env().unwrapped
+    model, data = env.model, env.data
+    site = model.site("end_effector").id
+    rng = np.random.default_rng(0)
+    angles = rng.uniform(-np.pi, np.pi, size=(1000, 7))
+    expected = np.empty((len(angles), 3))
+    for i, q in enumerate(angles):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        expected[i] = data.site_xpos[site]
+    err64 = np.abs(end_effector(torch.as_tensor(angles)).numpy() - expected).max()
+    err32 = np.abs(end_effector(torch.as_tensor(angles, dtype=torch.float32)).double().numpy() - expected).max()
+    print(f"reacher FK max abs error: float64 {err64:.2e} m, float32 {err32:.2e} m")
+    assert err64 < 1e-5 and err32 < 1e-5
+
+
+def test_reacher_goal_is_new_each_episode_and_in_the_state():
+    task = get_task("reacher", 5)
+    assert task.no_delta_dims == (0,)
+    env = task.make_env()
+    goals = []
+    obs, _ = env.reset(seed=3)
+    for _ in range(3):
+        goal = obs[7:10]
+        np.testing.assert_array_equal(goal, env.unwrapped.data.mocap_pos[0].astype(np.float32))
+        np.testing.assert_array_equal(obs[:7], 0.0)
+        for _ in range(5):
+            obs, _, terminated, truncated, _ = env.step(np.zeros(7, dtype=np.float32))
+            np.testing.assert_array_equal(obs[7:10], goal)  # the goal stays for the episode
+        assert truncated and not terminated
+        goals.append(goal)
+        obs, _ = env.reset()
+    assert len({tuple(g) for g in goals}) == 3
+
+
+def _roll(env, actions):
+    observations = []
+    for action in actions:
+        obs, reward, terminated, truncated, _ = env.step(action)
+        observations.append(np.append(obs, reward))
+        if terminated or truncated:
+            obs, _ = env.reset()  # resets draw from np_random and restart the TimeLimit
+            observations.append(np.append(obs, 0.0))
+    return np.stack(observations)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_env_snapshot_resumes_bit_for_bit(name):
+    """save -> k steps -> load (into the same env, and into a fresh one) -> the same k steps, bit for bit."""
+    task = get_task(name, 7)
+    env = task.make_env()
+    env.reset(seed=5)
+    rng = np.random.default_rng(2)
+    _roll(env, [_random_actions(env, rng) for _ in range(4)])
+    state = task.save_env_state(env)
+    actions = [_random_actions(env, rng) for _ in range(25)]  # crosses several resets
+    first = _roll(env, actions)
+    again = _roll(task.load_env_state(env, state), actions)
+    fresh = _roll(task.load_env_state(task.make_env(), state), actions)
+    np.testing.assert_array_equal(first, again)
+    np.testing.assert_array_equal(first, fresh)
+
+
+# ---------------------------------------------------------------- end to end, through the CLI
+
+
+@pytest.fixture
+def cli():
+    """The real command line in a subprocess, on one thread: these models are tiny, and two
+    OpenMP threads on a loaded 2-core machine run several times slower than one."""
+
+    def run(*args: str, cwd=None) -> subprocess.CompletedProcess:
+        env = dict(os.environ, PYTHONHASHSEED="0", OMP_NUM_THREADS="1")
+        return subprocess.run([sys.executable, "-m", "mbexplore", *args], cwd=cwd, env=env,
+                              capture_output=True, text=True, timeout=600)
+
+    return run
+
+
+@pytest.fixture
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+SMOKE = ["--preset", "tiny", "--quiet", "--steps", "90", "train.trial_length=40"]
+
+
+@pytest.mark.parametrize("name", TASKS + VARIANTS)
+def test_cli_smoke_run(cli, tmp_path, name):
+    """A tiny run of every task and variant finishes and logs its episodes."""
+    out = tmp_path / "run"
+    result = cli("train", name, *SMOKE, "--out", str(out), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((out / "status.json").read_text())["status"] == "finished"
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) >= 2 and int(rows[-1]["env_step"]) <= 90
+    assert all(np.isfinite(float(r["episode_reward"])) for r in rows)
+    assert (out / "checkpoints" / "model_00000090.pt").exists()
+    assert "task: " + name in (out / "config.yaml").read_text().replace("'", "")
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_exploration_run_resumes_exactly(tmp_path, one_thread):
+    """An explore-random reacher run (two envs, goals, D_unc) stopped and resumed equals the uninterrupted one."""
+    from mbexplore.runner.api import resume_run, start_run
+
+    config = load_config("reacher", "explore-random", preset="tiny",
+                         overrides=["train.num_steps=70", "train.trial_length=20", "train.freq_model_checkpoint=20"])
+    start_run(config, tmp_path / "whole").run(progress=False)
+    start_run(config, tmp_path / "cut").run(progress=False, until=55)  # last checkpoint at 40
+    resume_run(tmp_path / "cut").run(progress=False)
+    for log in ("results.csv", "uncertainty.csv"):
+        with open(tmp_path / "whole" / log) as f:
+            whole = [{k: v for k, v in row.items() if k != "wall_time"} for row in csv.DictReader(f)]
+        with open(tmp_path / "cut" / log) as f:
+            cut = [{k: v for k, v in row.items() if k != "wall_time"} for row in csv.DictReader(f)]
+        assert whole == cut and len(whole) >= 2, log
+
+
+def test_tasks_command_lists_mujoco_tasks(cli):
+    result = cli("tasks")
+    assert result.returncode == 0, result.stderr
+    for fragment in ("halfcheetah:", "walker2d:", "reacher:", "velocity_2, velocity_4, velocity_8", "backwards"):
+        assert fragment in result.stdout
+    assert "needs: pip install" not in result.stdout
+
+
+# ---------------------------------------------------------------- video
+
+
+@pytest.fixture(scope="module")
+def trained_cheetah(tmp_path_factory):
+    from mbexplore.runner.api import start_run
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    path = tmp_path_factory.mktemp("video") / "run"
+    config = load_config("halfcheetah", "pets", preset="tiny",
+                         overrides=["train.num_steps=60", "train.trial_length=30", "train.freq_model_checkpoint=30"])
+    start_run(config, path).run(progress=False)
+    torch.set_num_threads(threads)
+    return path
+
+
+def test_video_of_a_checkpoint(cli, trained_cheetah, tmp_path):
+    from mbexplore.render import VideoError, select_gl_backend
+
+    pytest.importorskip("imageio_ffmpeg")
+    try:
+        select_gl_backend()
+    except VideoError as err:
+        pytest.skip(str(err))
+    import imageio.v2 as imageio
+
+    out = tmp_path / "cheetah.mp4"
+    result = cli("video", str(trained_cheetah), "--checkpoint", "30", "--out", str(out), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "wrote" in result.stdout
+    frames = [frame for frame in imageio.get_reader(str(out), format="ffmpeg")]  # (list() asks its inf length)
+    assert len(frames) == 31 and frames[0].ndim == 3 and frames[0].std() > 0  # reset frame + 30 steps
+
+
+@pytest.mark.parametrize(
+    ("setup", "fragment"),
+    [
+        ("missing", "is not a run directory"),
+        ("cartpole", "has no renderer"),
+        ("no_checkpoint", "has no model checkpoints"),
+        ("bad_step", "no checkpoint at step 7"),
+    ],
+)
+def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragment):
+    run = tmp_path / "run"
+    args = []
+    if setup == "cartpole":
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "config.yaml").write_text(load_config("cartpole").to_yaml())
+        (run / "checkpoints" / "model_00000010.pt").write_bytes(b"")
+    elif setup == "no_checkpoint":
+        run.mkdir()
+        (run / "config.yaml").write_text((trained_cheetah / "config.yaml").read_text())
+    elif setup == "bad_step":
+        run, args = trained_cheetah, ["--checkpoint", "7"]
+    result = cli("video", str(run), *args, cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], result.stderr
