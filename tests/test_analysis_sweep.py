@@ -1,0 +1,144 @@
+"""`mbexplore sweep`: a grid on the local process pool, a resumed interrupted sweep, and a loopback Ray cluster."""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+
+import pytest
+from conftest import run_cli
+
+from mbexplore.analysis.sweep import ProgressTable, plan_sweep, run_ray
+from mbexplore.cli import main
+from mbexplore.config import load_config
+from mbexplore.runner.api import start_run
+from mbexplore.runner.run_dir import RunDirectory
+
+FAST = ["planner.population_size=20", "planner.num_iterations=1", "planner.horizon=5", "model_training.num_epochs=5"]
+TINY = ["--preset", "tiny", "--steps", "210", *FAST]  # one model training at step 200, then 10 planned steps
+
+
+def status(path):
+    return json.loads((path / "status.json").read_text())
+
+
+@pytest.mark.slow
+def test_local_sweep_runs_the_grid_and_a_second_call_skips_it(tmp_path):
+    out = tmp_path / "sweep"
+    result = run_cli("sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "1", "--out", str(out),
+                     "--workers", "2", "--refresh", "0.5", *TINY)
+    assert result.returncode == 0, result.stderr
+    runs = [out / "cartpole" / "pets" / f"seed_{s}" for s in (0, 1)]
+    for seed, run in enumerate(runs):
+        assert status(run) == {"status": "finished", "env_step": 210, "episodes": status(run)["episodes"]}
+        config = (run / "config.yaml").read_text()
+        assert f"seed: {seed}\n" in config and "population_size: 20\n" in config and "num_steps: 210\n" in config
+    assert "cartpole/pets/seed_0" in result.stdout and "2 finished" in result.stdout
+    assert "(local, 2 at a time, 1 torch thread each)" in result.stdout
+    before = [(r / "results.csv").read_bytes() for r in runs]
+
+    again = run_cli("sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "1", "--out", str(out), *TINY)
+    assert again.returncode == 0, again.stderr
+    assert "2 skipped" in again.stdout
+    assert [(r / "results.csv").read_bytes() for r in runs] == before
+
+
+@pytest.mark.slow
+def test_interrupted_sweep_finishes_without_redoing_the_finished_run(tmp_path):
+    out = tmp_path / "sweep"
+    overrides = ["train.num_steps=210", *FAST]
+    finished, unfinished = (out / "cartpole" / "pets" / f"seed_{s}" for s in (0, 1))
+    start_run(load_config("cartpole", "pets", preset="tiny", overrides=["seed=0", *overrides]), finished).run(progress=False)
+    start_run(load_config("cartpole", "pets", preset="tiny", overrides=["seed=1", *overrides]), unfinished).run(
+        progress=False, until=200)  # stopped at the checkpoint of step 200, as a killed sweep leaves it
+    assert status(unfinished)["status"] == "running" and (unfinished / "checkpoints" / "state.pt").is_file()
+    results = finished / "results.csv"
+    kept_bytes, kept_mtime = results.read_bytes(), results.stat().st_mtime_ns
+    episodes_before = len((unfinished / "results.csv").read_text().splitlines())
+
+    result = run_cli("sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "1", "--out", str(out),
+                     "--workers", "1", "--refresh", "0.5", *TINY)
+    assert result.returncode == 0, result.stderr
+    assert results.read_bytes() == kept_bytes and results.stat().st_mtime_ns == kept_mtime
+    assert status(unfinished)["status"] == "finished" and status(unfinished)["env_step"] == 210
+    assert len((unfinished / "results.csv").read_text().splitlines()) >= episodes_before
+    assert "1 finished, 1 skipped" in result.stdout
+
+
+@pytest.mark.slow
+def test_ray_sweep_on_a_loopback_cluster(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    out = tmp_path / "sweep"
+    jobs = plan_sweep(["cartpole"], ["pets", "explore-random"], [0], out, preset="tiny", steps=210, overrides=FAST)
+    ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, num_cpus=2, log_to_driver=False)
+    try:
+        assert ray.nodes()[0]["NodeManagerAddress"] == "127.0.0.1"
+        assert all(node["NodeManagerAddress"] == "127.0.0.1" for node in ray.nodes())
+        table = ProgressTable(jobs, stream=io.StringIO())
+        run_ray(jobs, table, cpus_per_run=1, max_retries=1, refresh=0.5)  # uses this connection, leaves it open
+        assert ray.is_initialized()
+    finally:
+        ray.shutdown()
+    assert [row.state for row in table.rows.values()] == ["finished", "finished"]
+    for agent in ("pets", "explore-random"):
+        run = out / "cartpole" / agent / "seed_0"
+        assert status(run)["status"] == "finished" and status(run)["env_step"] == 210
+    assert "2 finished" in table.stream.getvalue()
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["--tasks", "cartpol", "--agents", "pets", "--seeds", "0"], "unknown task 'cartpol' (allowed: cartpole"),
+        (["--tasks", "cartpole", "--agents", "ppo", "--seeds", "0"], "unknown agent 'ppo' (allowed: pets"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "x"], "invalid seed 'x'"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "planner.horizn=3"], "unknown key 'planner.horizn'"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--preset", "huge"], "unknown preset 'huge'"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--address", "auto"], "--address applies to --backend ray"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--workers", "0"], "--workers must be >= 1"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--workers", "2"],
+         "--workers applies to --backend local"),
+    ],
+)
+def test_sweep_bad_input_starts_nothing(tmp_path, capsys, args, fragment):
+    out = tmp_path / "sweep"
+    assert main(["sweep", *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0], err
+    assert not out.exists()
+
+
+def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):
+    stray = tmp_path / "sweep" / "cartpole" / "pets" / "seed_0"
+    stray.mkdir(parents=True)
+    (stray / "notes.txt").write_text("mine")
+    assert main(["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(tmp_path / "sweep")]) == 2
+    assert "holds files but no run" in capsys.readouterr().err
+    assert sorted(p.name for p in stray.iterdir()) == ["notes.txt"]
+
+
+def test_ray_backend_without_ray_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(out), "--backend", "ray"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install 'mbexplore[ray]'" in err[0]
+    assert not out.exists()
+
+
+def test_progress_table_reads_status_and_results(tmp_path):
+    jobs = plan_sweep(["cartpole"], ["pets"], [0, 1], tmp_path, preset="tiny", steps=400)
+    run = RunDirectory(jobs[0].run_dir)
+    run.path.mkdir(parents=True)
+    run.write_status("running", env_step=200, episodes=3)
+    (run.path / "results.csv").write_text("env_step,episode,episode_reward\n180,3,17.0\n250,4,42.5\n260,5,9")
+    table = ProgressTable(jobs, stream=io.StringIO(), started_at=0.0)
+    table.poll()
+    lines = table.lines()
+    assert "cartpole/pets/seed_0" in lines[1] and "running" in lines[1] and "250/400 ( 62%)" in lines[1]
+    assert lines[1].rstrip().endswith("42.5")  # the half-written last row is not read
+    assert "queued" in lines[2] and "0/400" in lines[2]
