@@ -1,0 +1,199 @@
+"""Planning time per step, mbexplore against mbrl-lib 0.2.0, same hyperparameters, same run.
+
+    bash benchmarks/mbrl_lib/setup_venv.sh                 # once: mbrl-lib in /tmp/mbrl-venv
+    .venv/bin/python benchmarks/compare_mbrl_lib.py        # 3 rounds x 20 steps each side
+    .venv/bin/python benchmarks/compare_mbrl_lib.py --record
+    .venv/bin/python benchmarks/compare_mbrl_lib.py --rounds 1 --steps 2 --warmup 1 \\
+        --override planner.population_size=20 --override planner.num_particles=5   # smoke
+
+Runs with mbexplore's virtualenv. Builds our four planners at the cart-pole
+preset (pets and the exploration agent with eps = 0.5, each in fp32 and bf16;
+see planning_speed.py) and, in the same run, mbrl-lib's PETS planner through
+``benchmarks/mbrl_lib/plan_step.py`` in the mbrl-lib virtualenv (a
+subprocess). The two sides alternate: round r times ``--steps`` act() calls
+of each of our planners, then starts plan_step.py for ``--steps`` calls (it
+warms up on its own); odd rounds go the other way round. Medians are over
+all rounds' steps. The hyperparameters handed to plan_step.py are read from
+our resolved config, so ``--override`` changes both sides alike; a setting
+that plan_step.py cannot reproduce stops the script.
+
+Reports each of our planners' median, mbrl-lib's PETS median and the ratio
+mbrl-lib time / our time (above 1: we are faster).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+import benchlib
+import planning_speed as ps
+from mbexplore.config import ConfigError, ExperimentConfig
+from mbexplore.tasks import get_task
+
+PLAN_STEP = benchlib.BENCH_DIR / "mbrl_lib" / "plan_step.py"
+
+# Issue 6's targets for the ratio mbrl-lib PETS time / our time, on its 2-core CPU.
+TARGETS = {("pets", "fp32"): 2.0, ("pets", "bf16"): 8.0, ("explore", "bf16"): 1.0}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds (default 3)")
+    p.add_argument("--steps", type=int, default=20, help="timed act() calls per planner per round (default 20)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed act() calls first, each side (default 3)")
+    p.add_argument("--agents", default="pets,explore")
+    p.add_argument("--precisions", default="fp32,bf16")
+    p.add_argument("--epsilon", type=float, default=0.5)
+    p.add_argument("--preset", default="thesis")
+    p.add_argument("--threads", type=int, default=None, help="torch threads, both sides (default: torch's own here)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, applied to both sides (repeatable)")
+    p.add_argument("--mbrl-python", default=None,
+                   help="python of the mbrl-lib venv (default $MBRL_VENV/bin/python, else /tmp/mbrl-venv/bin/python)")
+    p.add_argument("--timeout", type=float, default=1800, help="seconds allowed for one plan_step.py run")
+    benchlib.add_record_args(p)
+    return p.parse_args(argv)
+
+
+def plan_step_flags(cfg: ExperimentConfig) -> list[str]:
+    """plan_step.py's flags for exactly our config; refuses what it cannot mirror."""
+    d, p = cfg.dynamics, cfg.planner
+    problems = []
+    if p.optimizer != "cem":
+        problems.append(f"planner.optimizer={p.optimizer} (mbrl-lib side is CEM)")
+    if d.activation != "silu":
+        problems.append(f"dynamics.activation={d.activation} (plan_step.py uses SiLU)")
+    if d.num_elites != d.ensemble_size:
+        problems.append("dynamics.num_elites != ensemble_size (random weights: no elites on the mbrl-lib side)")
+    if d.learn_logvar_bounds or (d.min_logvar, d.max_logvar) != (-10.0, 0.5):
+        problems.append("log-variance bounds differ from mbrl-lib's fixed -10 / 0.5")
+    if p.clipped_normal or not p.return_mean_elites:
+        problems.append("plan_step.py uses clipped_normal=false, return_mean_elites=true")
+    if problems:
+        raise ConfigError("cannot mirror this config on the mbrl-lib side: " + "; ".join(problems))
+    return [
+        "--population", str(p.population_size), "--particles", str(p.num_particles),
+        "--horizon", str(p.horizon), "--iterations", str(p.num_iterations),
+        "--elite-ratio", str(p.elite_ratio), "--alpha", str(p.alpha),
+        "--ensemble-size", str(d.ensemble_size), "--hidden-size", str(d.hidden_size),
+        "--num-layers", str(d.num_hidden_layers), "--propagation", d.propagation,
+    ]
+
+
+def mbrl_python(args) -> Path:
+    if args.mbrl_python:
+        return Path(args.mbrl_python)
+    return Path(os.environ.get("MBRL_VENV", benchlib.MBRL_VENV_DEFAULT)) / "bin" / "python"
+
+
+def run_theirs(python: Path, flags: list[str], args, round_index: int) -> dict:
+    cmd = [str(python), str(PLAN_STEP), "--steps", str(args.steps), "--warmup", str(args.warmup),
+           "--threads", str(torch.get_num_threads()), "--seed", str(args.seed + round_index),
+           "--device", args.device, *flags]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f"plan_step.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    return json.loads(lines[-1])
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    python = mbrl_python(args)
+    if not python.exists():
+        print(f"compare_mbrl_lib: no mbrl-lib venv at {python}; run: bash benchmarks/mbrl_lib/setup_venv.sh",
+              file=sys.stderr)
+        return 2
+    info = benchlib.machine_info()
+    # planning_speed's case builder reads these fields.
+    ps_args = argparse.Namespace(preset=args.preset, device=args.device, seed=args.seed, override=args.override,
+                                 epsilon=args.epsilon)
+    cfg0 = ps.case_config("cartpole", "pets", "fp32", ps_args)
+    flags = plan_step_flags(cfg0)
+    task = get_task("cartpole", cfg0.train.trial_length)
+    data = ps.random_transitions(task, 1000, args.seed)
+    cases = [ps.build_planning_case(task, agent, precision, data, ps_args)
+             for agent in args.agents.split(",") for precision in args.precisions.split(",")]
+    for case in cases:  # each case gets the same mirrored settings as the mbrl-lib side
+        assert plan_step_flags(case.cfg) == flags, case.label
+        case.act(args.warmup, record=False)
+
+    theirs_times: list[float] = []
+    theirs_meta = None
+    for r in range(args.rounds):
+        sides = ["ours", "theirs"] if r % 2 == 0 else ["theirs", "ours"]
+        for side in sides:
+            if side == "ours":
+                for case in cases:
+                    case.act(args.steps)
+            else:
+                out = run_theirs(python, flags, args, r)
+                theirs_meta = out
+                theirs_times += out["results"][0]["step_times_s"]
+        print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
+
+    theirs = benchlib.summarize(theirs_times)
+    rows, report_rows = [], []
+    pets_by_precision = {c.precision: c for c in cases if c.agent == "pets"}
+    for case in cases:
+        ours = benchlib.summarize(case.times)
+        ratio = theirs["median_s"] / ours["median_s"]
+        target = TARGETS.get((case.agent, case.precision))
+        vs_pets = pets_by_precision.get(case.precision)
+        explore_over_pets = (ours["median_s"] / benchlib.summarize(vs_pets.times)["median_s"]
+                             if case.agent == "explore" and vs_pets else None)
+        rows.append([
+            case.agent, case.precision, benchlib.fmt_ms(ours["median_s"]), benchlib.fmt_ms(theirs["median_s"]),
+            benchlib.fmt_ratio(ratio), "-" if target is None else f">= {target:g}x" if target > 1 else "> 1x",
+            "-" if target is None else ("yes" if ratio >= target and (target > 1 or ratio > 1) else "no"),
+            benchlib.fmt_ratio(explore_over_pets),
+        ])
+        report_rows.append({"agent": case.agent, "precision": case.precision, "ours": ours,
+                            "ours_step_times_s": case.times, "ratio_mbrl_over_ours": ratio,
+                            "target_ratio": target, "explore_over_pets": explore_over_pets})
+    p = cfg0.planner
+    shape = f"{p.population_size} x {p.num_particles} x {p.horizon} x {p.num_iterations}"
+    body = (
+        f"Cart-pole planning per step, ours against mbrl-lib {theirs_meta['mbrl_version']} PETS "
+        f"(pop x particles x horizon x iters = {shape}, {cfg0.dynamics.ensemble_size} members of "
+        f"{cfg0.dynamics.num_hidden_layers} x {cfg0.dynamics.hidden_size} SiLU, {cfg0.dynamics.propagation}; "
+        f"{args.rounds} alternating rounds x {args.steps} steps each side; torch threads "
+        f"{torch.get_num_threads()} both sides; mbrl-lib side: torch {theirs_meta['torch_version']}, "
+        f"hydra {theirs_meta['hydra_version']})\n\n"
+        + benchlib.markdown_table(
+            ["ours", "precision", "ours median ms", "mbrl-lib PETS median ms", "mbrl-lib / ours",
+             "issue 6 target", "met", "explore / our pets"], rows)
+        + f"\n\nmbrl-lib PETS: median {benchlib.fmt_ms(theirs['median_s'])} ms, q1–q3 "
+          f"{benchlib.fmt_ms(theirs['q1_s'])}–{benchlib.fmt_ms(theirs['q3_s'])} ms over {theirs['n']} steps."
+    )
+    print(body)
+    report = {"machine": info, "command": benchlib.command_line(), "args": vars(args), "plan_step_flags": flags,
+              "mbrl_lib": {**theirs, "step_times_s": theirs_times, "meta": {k: v for k, v in theirs_meta.items()
+                                                                            if k != "results"}},
+              "ours": report_rows}
+    benchlib.write_json(args.json, report)
+    if args.record:
+        smoke = args.rounds * args.steps < 20 or args.warmup < 3
+        notes = [f"- overrides (both sides): {' '.join(args.override)}"] if args.override else []
+        benchlib.append_results(f"compare_mbrl_lib ({args.preset} cart-pole preset, device {args.device})", info,
+                                body, smoke=smoke, notes=notes, path=args.results_md)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except ConfigError as err:
+        print(f"compare_mbrl_lib: {err}", file=sys.stderr)
+        sys.exit(2)
