@@ -76,14 +76,21 @@ class CEMOptimizer:
         best = mu.clone()
         for _ in range(self.num_iterations):
             population = self._sample(mu, var, generator)
-            values = objective(population)
-            values = torch.where(torch.isnan(values), torch.full_like(values, -math.inf), values)
-            elite_values, elite_idx = values.topk(self.num_elites)
-            elites = population[elite_idx]
-            mu = self.alpha * mu + (1 - self.alpha) * elites.mean(dim=0)
-            var = self.alpha * var + (1 - self.alpha) * elites.var(dim=0, unbiased=False)
-            # Tensor ops rather than a Python `if`, so no device synchronization.
-            improved = elite_values[0] > best_value
-            best = torch.where(improved, elites[0], best)
-            best_value = torch.maximum(elite_values[0], best_value)
+            mu, var, _, best, best_value = self._refit(population, objective(population), mu, var, best, best_value)
         return mu if self.return_mean_elites else best
+
+    def _refit(self, population, values, mu, var, best, best_value):
+        """One CEM update from scored candidates (P, H, A), values (P,).
+
+        Returns the new mean and variance (momentum ``alpha``), the elites
+        (best first), and the best sequence and value seen so far.
+        """
+        values = torch.where(torch.isnan(values), torch.full_like(values, -math.inf), values)
+        elite_values, elite_idx = values.topk(min(self.num_elites, population.shape[0]))
+        elites = population[elite_idx]
+        mu = self.alpha * mu + (1 - self.alpha) * elites.mean(dim=0)
+        var = self.alpha * var + (1 - self.alpha) * elites.var(dim=0, unbiased=False)
+        # Tensor ops rather than a Python `if`, so no device synchronization.
+        best = torch.where(elite_values[0] > best_value, elites[0], best)
+        best_value = torch.maximum(elite_values[0], best_value)
+        return mu, var, elites, best, best_value

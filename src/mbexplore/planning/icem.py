@@ -96,17 +96,8 @@ class ICEMOptimizer(CEMOptimizer):
                 extra.append(mu.unsqueeze(0))
             if extra:
                 population = torch.cat([population, *extra])
-            values = objective(population)
             evaluated += population.shape[0]
-            values = torch.where(torch.isnan(values), torch.full_like(values, -math.inf), values)
-            k = min(self.num_elites, population.shape[0])
-            elite_values, elite_idx = values.topk(k)
-            elites = population[elite_idx]
-            mu = self.alpha * mu + (1 - self.alpha) * elites.mean(dim=0)
-            var = self.alpha * var + (1 - self.alpha) * elites.var(dim=0, unbiased=False)
-            improved = elite_values[0] > best_value
-            best = torch.where(improved, elites[0], best)
-            best_value = torch.maximum(elite_values[0], best_value)
+            mu, var, elites, best, best_value = self._refit(population, objective(population), mu, var, best, best_value)
             carried = elites[: self.num_kept] if self.num_kept > 0 else None
         self.kept_elites = elites[: self.num_kept].clone() if self.num_kept > 0 else None
         self.last_num_sequences = evaluated
