@@ -245,6 +245,14 @@ def test_cli_smoke_run(cli, tmp_path, name):
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
 
 
+def test_cli_unknown_variant_is_one_line_and_no_run_dir(cli, tmp_path):
+    result = cli("train", "halfcheetah:velocity_fast", "--preset", "tiny", "--quiet", cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown reward variant 'velocity_fast'" in lines[0] and "velocity_<v>" in lines[0]
+    assert not (tmp_path / "runs").exists()
+
+
 def test_exploration_run_resumes_exactly(tmp_path, one_thread):
     """An explore-random reacher run (two envs, goals, D_unc) stopped and resumed equals the uninterrupted one."""
     from mbexplore.runner.api import resume_run, start_run

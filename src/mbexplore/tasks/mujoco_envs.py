@@ -70,7 +70,7 @@ class PetsHalfCheetahEnv(HalfCheetahEnv):
         with open(self.fullpath) as f:
             xml = f.read()
         total_mass = re.search(r'\s+settotalmass="([^"]+)"', xml)
-        if total_mass is None:
+        if total_mass is None or int(mujoco.__version__.split(".")[0]) < 4:
             return super()._initialize_simulation()
         model = mujoco.MjModel.from_xml_string(xml.replace(total_mass.group(0), ""))
         data = mujoco.MjData(model)
@@ -169,6 +169,16 @@ class SpecWalker2dEnv(Walker2dEnv):
 # ----------------------------------------------------------------- reacher
 
 
+def _remove(spec: mujoco.MjSpec, element) -> None:
+    """Delete a body or geom from a spec (``MjSpec.delete`` since MuJoCo 4; before, per element)."""
+    if hasattr(spec, "delete"):
+        spec.delete(element)
+    elif isinstance(element, mujoco.MjsBody):
+        spec.detach_body(element)
+    else:
+        element.delete()
+
+
 def build_reacher_model(pusher_xml: str) -> mujoco.MjModel:
     """The 7-DOF reacher, derived from gymnasium's Pusher arm with MjSpec.
 
@@ -183,9 +193,9 @@ def build_reacher_model(pusher_xml: str) -> mujoco.MjModel:
     """
     spec = mujoco.MjSpec.from_file(pusher_xml)
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
-    spec.delete(spec.geom("table"))
-    spec.delete(spec.body("object"))
-    spec.delete(spec.body("goal"))
+    _remove(spec, spec.geom("table"))
+    _remove(spec, spec.body("object"))
+    _remove(spec, spec.body("goal"))
     spec.body(reacher_task.LINK_NAMES[0]).pos = list(reacher_task.SHOULDER_POS)
     for name, (lo, hi), damping in zip(reacher_task.JOINT_NAMES, reacher_task.JOINT_RANGES, reacher_task.JOINT_DAMPING):
         joint = spec.joint(name)
@@ -194,7 +204,10 @@ def build_reacher_model(pusher_xml: str) -> mujoco.MjModel:
         else:
             joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
             joint.range = [lo, hi]
-        joint.damping[0] = damping
+        if np.ndim(joint.damping) == 0:  # a number before MuJoCo 4, a vector since
+            joint.damping = damping
+        else:
+            joint.damping[0] = damping
     for actuator in spec.actuators:
         actuator.ctrlrange = [-reacher_task.MAX_TORQUE, reacher_task.MAX_TORQUE]
     spec.body(reacher_task.LINK_NAMES[-1]).add_site(
