@@ -35,6 +35,20 @@ def trained_run(tmp_path_factory):
     return run
 
 
+@pytest.fixture
+def checkpointed_run(tmp_path):
+    """A run directory with a config and (empty) model checkpoints at 200 and 260: enough for
+    everything an evaluation checks before it loads a model."""
+    from mbexplore.config import load_config
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.yaml").write_text(load_config("cartpole", "pets", preset="tiny").to_yaml())
+    for step in (200, 260):
+        (run / "checkpoints" / f"model_{step:08d}.pt").write_bytes(b"")
+    return run
+
+
 def read_rows(path):
     with open(path) as handle:
         reader = csv.DictReader(handle)
@@ -91,9 +105,8 @@ def test_a_variant_without_its_own_environment_is_scored_with_its_torch_reward(t
         (["--episodes", "0"], "--episodes must be >= 1"),
     ],
 )
-def test_evaluate_bad_input_is_one_line_and_writes_nothing(trained_run, tmp_path, capsys, extra, fragment):
-    run = tmp_path / "copy"
-    shutil.copytree(trained_run, run, ignore=shutil.ignore_patterns("evaluation.csv", "checkpoint_uncertainty.csv"))
+def test_evaluate_bad_input_is_one_line_and_writes_nothing(checkpointed_run, capsys, extra, fragment):
+    run = checkpointed_run
     assert main(["evaluate", str(run), *extra]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0], err
@@ -106,6 +119,7 @@ def test_evaluate_a_folder_that_is_no_run(tmp_path, capsys):
     assert len(err) == 1 and "is not a run directory" in err[0]
 
 
+@pytest.mark.slow
 def test_uncertainty_scores_every_checkpoint_on_one_shared_dataset(trained_run, tmp_path, capsys):
     root = trained_run.parents[2]
     other = root / "cartpole" / "explore-random" / "seed_0"  # a second run of the task (a copy will do)

@@ -142,3 +142,42 @@ def test_progress_table_reads_status_and_results(tmp_path):
     assert "cartpole/pets/seed_0" in lines[1] and "running" in lines[1] and "250/400 ( 62%)" in lines[1]
     assert lines[1].rstrip().endswith("42.5")  # the half-written last row is not read
     assert "queued" in lines[2] and "0/400" in lines[2]
+
+
+class Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_table_redraws_in_place_on_a_terminal(tmp_path):
+    jobs = plan_sweep(["cartpole"], ["pets"], [0], tmp_path, preset="tiny", steps=400)
+    table = ProgressTable(jobs, stream=Terminal())
+    table.draw()
+    table.draw()
+    text = table.stream.getvalue()
+    assert text.count("cartpole/pets/seed_0") == 2 and text.count("\x1b[3F\x1b[J") == 1  # up 3 lines, clear, redraw
+
+
+def test_a_failing_run_is_reported_and_the_sweep_exits_1(tmp_path):
+    out = tmp_path / "sweep"
+    broken = out / "cartpole" / "pets" / "seed_0"
+    config = load_config("cartpole", "pets", preset="tiny", overrides=["seed=0", "train.num_steps=210", *FAST])
+    start_run(config, broken)  # config.yaml and status.json, as a run killed at once leaves them
+    (broken / "checkpoints").mkdir()
+    (broken / "checkpoints" / "state.pt").write_bytes(b"not a checkpoint")
+    result = run_cli("sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(out),
+                     "--workers", "1", "--refresh", "0.2", *TINY)
+    assert result.returncode == 1
+    assert "1 failed" in result.stdout
+    lines = [line for line in result.stderr.splitlines() if "failed:" in line]
+    assert len(lines) == 1 and str(broken) in lines[0]
+
+
+def test_an_existing_run_with_another_config_is_kept_with_a_warning(tmp_path):
+    run = tmp_path / "cartpole" / "pets" / "seed_0"
+    start_run(load_config("cartpole", "pets", preset="tiny", overrides=["planner.horizon=7"]), run)
+    warnings = []
+    jobs = plan_sweep(["cartpole"], ["pets"], [0], tmp_path, preset="tiny", warn=warnings.append)
+    assert len(jobs) == 1 and len(warnings) == 1
+    assert "keeps its own config.yaml" in warnings[0] and "planner.horizon" in warnings[0]
+    assert "horizon: 7\n" in (run / "config.yaml").read_text()

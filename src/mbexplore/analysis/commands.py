@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from mbexplore.analysis.runs import AnalysisError
+from mbexplore.config import ConfigError
 
 
 def _fail(message: str) -> int:
@@ -72,7 +73,7 @@ def cmd_evaluate(args) -> int:
         for plan in plans:
             evaluate_run(plan, args.episodes, args.seed, report=lambda line: _say(args, line))
             _say(args, f"wrote {plan.run.path / 'evaluation.csv'}")
-    except AnalysisError as err:
+    except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     return 0
 
@@ -90,7 +91,7 @@ def cmd_uncertainty(args) -> int:
         runs = _load_runs(paths)
         checkpoint_uncertainties(runs, data_dir=args.data_dir, trajectories=args.trajectories,
                                  data_seed=args.data_seed, device=args.device, report=lambda line: _say(args, line))
-    except AnalysisError as err:
+    except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     return 0
 
@@ -131,13 +132,13 @@ def cmd_sweep(args) -> int:
         warn = lambda line: print(f"mbexplore: warning: {line}", file=sys.stderr)  # noqa: E731
         jobs = sweep.plan_sweep(tasks, agents, seeds, args.out, preset=args.preset, steps=args.steps,
                                 overrides=overrides, threads=threads, warn=warn)
-    except AnalysisError as err:
+    except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
 
     table = sweep.ProgressTable(jobs)
     where = (f"local, {workers} at a time, {threads} torch thread{'s' if threads != 1 else ''} each"
              if args.backend == "local" else f"ray ({args.address or 'private instance on 127.0.0.1'})")
-    print(f"sweep: {len(jobs)} runs under {Path(args.out).resolve()} ({where})", flush=True)
+    print(f"sweep: {len(jobs)} run{'s' if len(jobs) != 1 else ''} under {Path(args.out).resolve()} ({where})", flush=True)
     try:
         if args.backend == "local":
             sweep.run_local(jobs, workers, table, refresh=args.refresh)
@@ -166,7 +167,7 @@ def cmd_plot(args) -> int:
         if args.smooth < 0:
             raise AnalysisError(f"--smooth must be >= 0 (got {args.smooth})")
         runs = discover_runs(args.root)
-    except AnalysisError as err:
+    except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     figures = make_figures(runs, args.x, reference, smoothing=args.smooth)
     if not figures:
@@ -199,7 +200,7 @@ def cmd_report(args) -> int:
             raise AnalysisError(f"--out {out} is a folder; give a file name such as report.html")
         reference = _reference(args)
         runs = discover_runs(args.root)
-    except AnalysisError as err:
+    except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     command = _report_command(args)
     report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference)

@@ -222,7 +222,8 @@ def plan_evaluation(
     task = task_of(run)
     try:
         where = resolve_device(config.device)
-    except RuntimeError as err:
+        task.make_env().close()  # an environment that cannot be built (a missing extra) fails here, not midway
+    except (RuntimeError, ConfigError) as err:
         raise AnalysisError(f"{run.path}: {err}") from None
     return EvaluationPlan(run, config, task, select_checkpoints(run, checkpoint), resolve_variants(task, variants), where)
 

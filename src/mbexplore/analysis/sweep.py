@@ -238,8 +238,11 @@ class ProgressTable:
     stream: TextIO = field(default_factory=lambda: sys.stdout)
     started_at: float = field(default_factory=time.time)
     rows: dict[str, RunProgress] = field(init=False)
+    quiet_interval: float = 60.0
     _drawn_lines: int = field(default=0, init=False)
     _last_key: tuple | None = field(default=None, init=False)
+    _last_steps: tuple | None = field(default=None, init=False)
+    _last_print: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
         self.rows = {job.run_dir: RunProgress(job) for job in self.jobs}
@@ -300,10 +303,14 @@ class ProgressTable:
             self.stream.write("\n".join(lines) + "\n")
             self._drawn_lines = len(lines)
         else:
-            key = tuple((r.state, r.env_step if r.state != "running" else None) for r in self.rows.values())
-            if force or key != self._last_key:
+            # Off a terminal (a log file): print when a run changes state, and at most
+            # every `quiet_interval` seconds while runs only advance.
+            states = tuple(r.state for r in self.rows.values())
+            steps = tuple(r.env_step for r in self.rows.values())
+            due = time.time() - self._last_print >= self.quiet_interval and steps != self._last_steps
+            if force or states != self._last_key or due:
                 self.stream.write("\n".join(lines) + "\n\n")
-                self._last_key = key
+                self._last_key, self._last_steps, self._last_print = states, steps, time.time()
         self.stream.flush()
 
     @property

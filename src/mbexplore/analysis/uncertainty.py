@@ -27,6 +27,7 @@ from mbexplore.analysis.runs import (
     run_root_of,
     write_csv,
 )
+from mbexplore.config import ConfigError
 from mbexplore.runner.build import resolve_device
 from mbexplore.runner.run_dir import atomic_write_bytes
 from mbexplore.tasks import Task, get_task
@@ -140,7 +141,10 @@ def checkpoint_uncertainties(
         dynamics_of.setdefault(base, tasks[run.task] if base == run.task else get_task(base, run.config.train.trial_length))
     datasets = {}
     for name, task in dynamics_of.items():
-        datasets[name], collected = load_or_collect_dataset(task, name, data_dir, trajectories, data_seed)
+        try:
+            datasets[name], collected = load_or_collect_dataset(task, name, data_dir, trajectories, data_seed)
+        except ConfigError as err:  # e.g. the task's environment needs an extra that is not installed
+            raise AnalysisError(f"cannot collect random-policy data for {name}: {err}") from None
         if report is not None:
             verb = "collected" if collected else "reusing"
             report(f"{verb} {len(datasets[name])} random-policy transitions of {name}: {datasets[name].path}")
