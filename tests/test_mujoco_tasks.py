@@ -306,7 +306,7 @@ def test_video_of_a_checkpoint(cli, trained_cheetah, tmp_path):
     import imageio.v2 as imageio
 
     out = tmp_path / "cheetah.mp4"
-    result = cli("video", str(trained_cheetah), "--checkpoint", "30", "--out", str(out), cwd=tmp_path)
+    result = cli("video", str(trained_cheetah), "--checkpoint", "30", "--variant", "velocity_2", "--out", str(out), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "wrote" in result.stdout
     frames = [frame for frame in imageio.get_reader(str(out), format="ffmpeg")]  # (list() asks its inf length)

@@ -50,7 +50,7 @@ def register(subparsers) -> None:
     parser.add_argument("--out", metavar="FILE.mp4", help="output file (default RUN_DIR/videos/model_<STEP>.mp4)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes to play, one after the other (default 1)")
     parser.add_argument("--variant", default=None, help="plan on a reward variant of the task, e.g. velocity_4")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the episodes' resets and the planner (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the environment and the planner (default 0)")
     parser.set_defaults(handler=cmd_video)
 
 
@@ -139,8 +139,9 @@ def make_video(
         raise VideoError(f"{run_dir} is not a run directory (no config.yaml)")
     try:
         config = load_run_config(run_dir / "config.yaml")
-        task = get_task(config.task, config.train.trial_length)
-        reward_fn = task.reward(variant)
+        # With a variant, the environment's reward is the variant's too, so the
+        # printed returns are the transfer task's.
+        task = get_task(config.task, config.train.trial_length).for_variant(variant)
     except ConfigError as err:
         raise VideoError(str(err)) from None
     except KeyError as err:
@@ -168,7 +169,7 @@ def make_video(
     model.eval()
     low = np.asarray(env.action_space.low, dtype=np.float32)
     high = np.asarray(env.action_space.high, dtype=np.float32)
-    agent = build_mpc_agent(config, task, model, low, high, seeded_generator(streams[1], device), reward_fn=reward_fn)
+    agent = build_mpc_agent(config, task, model, low, high, seeded_generator(streams[1], device))
 
     out_path = Path(out) if out else run_dir / "videos" / f"model_{step:08d}{'_' + variant if variant else ''}.mp4"
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -177,7 +178,7 @@ def make_video(
     try:
         with imageio.get_writer(out_path, fps=fps, macro_block_size=8) as writer:
             for episode in range(episodes):
-                obs, _ = env.reset(seed=seed + episode)
+                obs, _ = env.reset(seed=seed if episode == 0 else None)  # seeded once, then continuing
                 agent.reset()
                 writer.append_data(env.render())
                 total, done = 0.0, False
