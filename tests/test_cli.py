@@ -20,6 +20,7 @@ TINY = ["--preset", "tiny", "--quiet"]
         (["train", "cartpole", "--seed", "x"], "invalid int value: 'x'"),
         (["train", "cartpole", "--device", "tpu"], "invalid choice: 'tpu'"),
         (["train"], "missing TASK"),
+        (["train", "cartpole", "--threads", "0"], "--threads must be >= 1"),
     ],
 )
 def test_bad_input_exits_nonzero_with_one_line_and_no_run_dir(cli, tmp_path, args, fragment):

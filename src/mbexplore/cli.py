@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="continue an interrupted run from its last checkpoint")
     train.add_argument("--overwrite", action="store_true", help="replace an existing run in the run directory")
     train.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    train.add_argument("--threads", type=int, metavar="N",
+                       help="CPU threads for torch (default: torch's choice; 1 is fastest on a busy machine)")
 
     sub.add_parser("tasks", help="list the tasks and their presets")
 
@@ -96,6 +98,12 @@ def cmd_train(args) -> int:
     from mbexplore.runner.run_dir import RunDirectory
 
     task, overrides = _split_items(args.items)
+    if args.threads is not None:
+        if args.threads < 1:
+            return _fail(f"--threads must be >= 1 (got {args.threads})")
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         if args.resume is not False:
             if overrides:
