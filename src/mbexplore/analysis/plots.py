@@ -24,6 +24,7 @@ bars are the numbers drawn.
 from __future__ import annotations
 
 import io
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -367,6 +368,12 @@ def plot_checkpoint_evaluation(
     return result
 
 
+def _natural_key(name: str) -> list:
+    """``velocity_2`` before ``velocity_10``."""
+    return [(0, float(part), "") if part.replace(".", "", 1).isdigit() else (1, 0.0, part)
+            for part in re.split(r"(\d+(?:\.\d+)?)", name) if part]
+
+
 def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotResult | None:
     """Grouped bars: per reward variant, each agent's return with its last evaluated checkpoint."""
     values: dict[str, dict[str, list[float]]] = {}
@@ -380,7 +387,7 @@ def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotR
                 values.setdefault(agent, {}).setdefault(variant, []).append(mean)
     if not values:
         return None
-    groups = sorted({v for per_agent in values.values() for v in per_agent})
+    groups = sorted({v for per_agent in values.values() for v in per_agent}, key=_natural_key)
     agents = agent_order(values)
     figure = _new_figure(f"{task}: transfer to other rewards (last evaluated checkpoint)",
                          "reward variant", "evaluation return (mean ± std over seeds)")
