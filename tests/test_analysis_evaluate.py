@@ -29,7 +29,7 @@ def trained_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("evaluate") / "runs"
     run = root / "cartpole" / "pets" / "seed_0"
-    result = run_cli("train", "cartpole", "--preset", "tiny", "--steps", "260", "--quiet", "--out", str(run),
+    result = run_cli("train", "cartpole", "--preset", "tiny", "--steps", "260", "--quiet", "--threads", "1", "--out", str(run),
                      "train.freq_model_checkpoint=100", "planner.population_size=30", "planner.num_particles=5")
     assert result.returncode == 0, result.stderr
     return run

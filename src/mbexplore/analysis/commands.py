@@ -36,6 +36,16 @@ def _split_overrides(items) -> tuple[list[str], list[str]]:
     return [i for i in items if "=" not in i], [i for i in items if "=" in i]
 
 
+def _set_threads(args) -> None:
+    if args.threads is None:
+        return
+    if args.threads < 1:
+        raise AnalysisError(f"--threads must be >= 1 (got {args.threads})")
+    import torch
+
+    torch.set_num_threads(args.threads)
+
+
 def _load_runs(paths):
     from mbexplore.analysis.runs import load_run
 
@@ -68,6 +78,7 @@ def cmd_evaluate(args) -> int:
             raise AnalysisError(f"--episodes must be >= 1 (got {args.episodes})")
         if args.seed < 0:
             raise AnalysisError(f"--seed must be >= 0 (got {args.seed})")
+        _set_threads(args)
         runs = _load_runs(paths)
         plans = [plan_evaluation(run, args.checkpoint, args.variants or [], overrides, args.device) for run in runs]
         for plan in plans:
@@ -88,6 +99,7 @@ def cmd_uncertainty(args) -> int:
             raise AnalysisError(f"unexpected override '{overrides[0]}' (uncertainty takes run directories only)")
         if args.trajectories < 1:
             raise AnalysisError(f"--trajectories must be >= 1 (got {args.trajectories})")
+        _set_threads(args)
         runs = _load_runs(paths)
         checkpoint_uncertainties(runs, data_dir=args.data_dir, trajectories=args.trajectories,
                                  data_seed=args.data_seed, device=args.device, report=lambda line: _say(args, line))
@@ -237,6 +249,7 @@ def register(subparsers) -> None:
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")
     evaluate.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
                           help="where the model runs (default: the run's setting)")
+    evaluate.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(handler=cmd_evaluate)
 
@@ -251,6 +264,7 @@ def register(subparsers) -> None:
                              help="random-policy trials in a newly collected dataset (default 10)")
     uncertainty.add_argument("--data-seed", type=int, default=0, help="seed of a newly collected dataset (default 0)")
     uncertainty.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    uncertainty.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     uncertainty.add_argument("--quiet", action="store_true")
     uncertainty.set_defaults(handler=cmd_uncertainty)
 
