@@ -181,3 +181,17 @@ def test_an_existing_run_with_another_config_is_kept_with_a_warning(tmp_path):
     assert len(jobs) == 1 and len(warnings) == 1
     assert "keeps its own config.yaml" in warnings[0] and "planner.horizon" in warnings[0]
     assert "horizon: 7\n" in (run / "config.yaml").read_text()
+
+
+@pytest.mark.slow
+def test_ray_backend_without_an_address_starts_and_stops_a_private_loopback_instance(tmp_path, monkeypatch):
+    pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    out = tmp_path / "sweep"
+    result = run_cli("sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(out),
+                     "--backend", "ray", "--refresh", "0.5", *TINY)
+    assert result.returncode == 0, result.stderr
+    assert "(ray (private instance on 127.0.0.1))" in result.stdout and "1 finished" in result.stdout
+    assert status(out / "cartpole" / "pets" / "seed_0")["status"] == "finished"

@@ -382,6 +382,9 @@ def run_ray(
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
+            # A private instance stays on this machine: loopback only, no dashboard, and no usage
+            # statistics sent anywhere unless the user asked for them.
+            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
             ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False)
         started_here = True
     try:
