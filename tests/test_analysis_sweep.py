@@ -68,10 +68,16 @@ def test_interrupted_sweep_finishes_without_redoing_the_finished_run(tmp_path):
 
 @pytest.mark.slow
 def test_ray_sweep_on_a_loopback_cluster(tmp_path, monkeypatch):
-    ray = pytest.importorskip("ray")
+    # Set before Ray is imported (it reads them then), and for the processes it starts.
     monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    ray = pytest.importorskip("ray")
+    from ray._private import ray_constants
+
+    # Ray imported earlier in this session without the variable would take 127.0.0.1 for the
+    # machine's network address; keep it on loopback all the same.
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
     out = tmp_path / "sweep"
     jobs = plan_sweep(["cartpole"], ["pets", "explore-random"], [0], out, preset="tiny", steps=210, overrides=FAST)
     ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, num_cpus=2, log_to_driver=False)

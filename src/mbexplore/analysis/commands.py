@@ -133,7 +133,7 @@ def cmd_sweep(args) -> int:
         else:
             if args.workers is not None:
                 raise AnalysisError("--workers applies to --backend local (Ray places runs by --cpus-per-run and --gpus-per-run)")
-            sweep.import_ray()
+            sweep.import_ray(private=not args.address)
             cpus = 1.0 if args.cpus_per_run is None else args.cpus_per_run
             gpus = 0.0 if args.gpus_per_run is None else args.gpus_per_run
             if cpus <= 0 or gpus < 0:

@@ -352,7 +352,23 @@ def run_local(jobs: Sequence[SweepJob], workers: int, table: ProgressTable, refr
     table.draw()
 
 
-def import_ray():
+PRIVATE_RAY_ENVIRONMENT = {
+    # Ray on Linux replaces a loopback node address by the machine's network address unless
+    # clusters are switched off (then it stays on 127.0.0.1, single node); read when Ray is imported.
+    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+    "RAY_USAGE_STATS_ENABLED": "0",  # send no usage statistics anywhere unless the user asked
+}
+
+
+def import_ray(private: bool = False):
+    """Import Ray (:class:`AnalysisError` with the install command when it is missing).
+
+    ``private``: the sweep will start its own instance on this machine, so Ray
+    is set up (before its first import) to stay on the loopback interface.
+    """
+    if private:
+        for key, value in PRIVATE_RAY_ENVIRONMENT.items():
+            os.environ.setdefault(key, value)
     try:
         import ray
     except ImportError:
@@ -376,15 +392,13 @@ def run_ray(
     ``address`` (``auto`` or ``host:port``); else starts a Ray instance bound
     to 127.0.0.1, shut down again at the end.
     """
-    ray = import_ray()
+    ray = import_ray(private=not address)
     started_here = False
     if not ray.is_initialized():
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            # A private instance stays on this machine: loopback only, no dashboard, and no usage
-            # statistics sent anywhere unless the user asked for them.
-            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+            # A private instance stays on this machine: loopback only (see PRIVATE_RAY_ENVIRONMENT), no dashboard.
             ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False)
         started_here = True
     try:
