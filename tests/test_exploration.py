@@ -229,3 +229,22 @@ def test_exploration_run_logs_and_resumes_exactly(tmp_path, agent):
     resumed.run(progress=False)
     assert _rows(cut.path / "results.csv") == rows
     assert _rows(cut.path / "uncertainty.csv") == unc
+
+
+def test_chunked_all_member_forward_matches_one_piece():
+    """fp32 planning runs the all-member forward in row chunks; the numbers are those of one piece."""
+    from mbexplore.models.dynamics import FP32_PLANNING_CHUNK
+
+    model = _model(seed=5)
+    n = 2 * FP32_PLANNING_CHUNK + 17
+    gen = torch.Generator().manual_seed(0)
+    obs, action = torch.randn(n, 2, generator=gen), torch.rand(n, 1, generator=gen) * 2 - 1
+    chunked_mean, chunked_logvar = model.predict_all_members(obs, action, planning=True)
+    whole_mean, whole_logvar = model.predict_all_members(obs, action, planning=False)
+    assert chunked_mean.shape == (5, n, 2)
+    torch.testing.assert_close(chunked_mean, whole_mean, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(chunked_logvar, whole_logvar, rtol=1e-5, atol=1e-6)
+    grouped, _ = model.step(obs, action, torch.Generator().manual_seed(3))
+    fused, var = model.step(obs, action, torch.Generator().manual_seed(3), with_disagreement=True)
+    torch.testing.assert_close(fused, grouped, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(var, model.disagreement(obs, action), rtol=1e-5, atol=1e-8)

@@ -29,6 +29,7 @@ from mbexplore.models.normalizer import Normalizer
 from mbexplore.tasks.base import ObsTransform
 
 PROPAGATIONS = ("random_model", "fixed_model", "expectation")
+FP32_PLANNING_CHUNK = 1536  # rows per all-member forward in fp32 planning (cache-sized)
 
 
 class DynamicsModel(nn.Module):
@@ -141,8 +142,21 @@ class DynamicsModel(nn.Module):
 
         ``planning`` uses the planning precision; otherwise full fp32 weights.
         """
-        x = self.model_input(obs, action).unsqueeze(0).expand(self.ensemble_size, *obs.shape[:1], -1)
-        return self._plan_forward(x) if planning else self.ensemble(x)
+        x = self.model_input(obs, action)
+        if not planning:
+            return self.ensemble(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
+        # fp32 activations of all members on all particles overflow the cache
+        # (5 x 7,000 x 200 floats at the cart-pole preset); row chunks of
+        # FP32_PLANNING_CHUNK keep them in it: 70 -> 47 ms per forward, measured.
+        # bf16 gains nothing from chunking, so it runs in one piece.
+        chunk = FP32_PLANNING_CHUNK if self.planning_dtype == torch.float32 else x.shape[0]
+        if x.shape[0] <= chunk:
+            return self._plan_forward(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
+        parts = [
+            self._plan_forward(x[i : i + chunk].unsqueeze(0).expand(self.ensemble_size, -1, -1))
+            for i in range(0, x.shape[0], chunk)
+        ]
+        return torch.cat([m for m, _ in parts], dim=1), torch.cat([v for _, v in parts], dim=1)
 
     def draw_assignment(self, num_particles: int, generator: torch.Generator) -> torch.Tensor:
         """A balanced random dealing of ``num_particles`` particles to the elites (padded perm).
