@@ -218,18 +218,23 @@ def plot_training_return(
         for agent in agent_order(runs_by_agent):
             if agent not in THESIS_AGENT_NAMES:
                 continue
-            seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in reference.returns(task, agent)]
-            summary = aggregate(seeds, smoothing=smoothing)
-            if summary is None:
-                continue
-            curve = Curve(f"thesis: {agent}", *summary, num_seeds=len(seeds), reference=True)
-            result.curves.append(curve)
-            _draw_curve(ax, curve, agent_color(agent))
+            _add_reference_curve(ax, result, agent, reference.returns(task, agent), x_max, smoothing=smoothing)
         if x_axis == "total" and any(c.reference for c in result.curves):
             ax.annotate("thesis curves: training steps (its D_unc steps were not logged)",
                         xy=(0.01, 0.01), xycoords="axes fraction", fontsize="x-small", alpha=0.7)
     _finish_legend(ax)
     return result
+
+
+def _add_reference_curve(ax, result: "PlotResult", agent: str, seeds, x_max: float, **aggregate_options) -> None:
+    """The thesis's seeds of ``agent``, cut at our runs' last x, as one dashed mean ± std curve."""
+    seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in seeds]
+    summary = aggregate(seeds, **aggregate_options)
+    if summary is None:
+        return
+    curve = Curve(f"thesis: {agent}", *summary, num_seeds=len(seeds), reference=True)
+    result.curves.append(curve)
+    _draw_curve(ax, curve, agent_color(agent))
 
 
 def plot_epsilon(
@@ -260,13 +265,7 @@ def plot_epsilon(
         return None
     if reference is not None:
         for agent in agents:
-            seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in reference.epsilon(task, agent)]
-            summary = aggregate(seeds, interpolate=False)
-            if summary is None:
-                continue
-            curve = Curve(f"thesis: {agent}", *summary, num_seeds=len(seeds), reference=True)
-            result.curves.append(curve)
-            _draw_curve(ax, curve, agent_color(agent))
+            _add_reference_curve(ax, result, agent, reference.epsilon(task, agent), x_max, interpolate=False)
     ax.set_ylim(-0.03, 1.03)
     _finish_legend(ax)
     return result

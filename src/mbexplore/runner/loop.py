@@ -185,7 +185,7 @@ class TrainingRun:
         self.episode_length += 1
         bar.update(1)
         if terminated or truncated:
-            self._end_episode(bar)
+            self._end_episode()
         # Refit right after the step that completes the random trial, then every
         # freq_train_model steps: the model the next action plans with, and the
         # one the checkpoint at this step holds.
@@ -197,7 +197,7 @@ class TrainingRun:
         if not random_phase:
             bar.set_postfix_str(self._postfix(agent.last_planning_time), refresh=False)
 
-    def _end_episode(self, bar) -> None:
+    def _end_episode(self) -> None:
         self.episode += 1
         row = {
             "env_step": self.env_step,
