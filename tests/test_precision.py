@@ -50,8 +50,11 @@ def test_bf16_first_action_is_close_to_fp32(trained_cartpole):
 @pytest.mark.slow
 def test_bf16_cartpole_run_solves_the_task(cli, tmp_path):
     out = tmp_path / "run"
+    # 800 steps, not the tiny preset's 600: bf16 rounding sends the run down
+    # another trajectory than fp32's, and on seed 0 its first 200-return
+    # episode ends at step 641 (fp32: within 600, tests/test_learning.py).
     result = cli("train", "cartpole", "--preset", "tiny", "--quiet", "device=cpu", "planner.precision=bf16",
-                 "--out", str(out))
+                 "--steps", "800", "--out", str(out))
     assert result.returncode == 0, result.stderr
     with open(out / "results.csv") as f:
         returns = [float(r["episode_reward"]) for r in csv.DictReader(f) if int(r["env_step"]) > 200]

@@ -24,12 +24,18 @@ import math
 import torch
 from torch import nn
 
-from mbexplore.models.ensemble import GaussianEnsemble
+from mbexplore.models.ensemble import EnsembleLinear, GaussianEnsemble
 from mbexplore.models.normalizer import Normalizer
 from mbexplore.tasks.base import ObsTransform
 
 PROPAGATIONS = ("random_model", "fixed_model", "expectation")
-FP32_PLANNING_CHUNK = 1536  # rows per all-member forward in fp32 planning (cache-sized)
+# All-member planning forwards run in row chunks whose hidden activations
+# (members x rows x hidden x bytes) stay near this size, so each layer's
+# output is still in the core's cache when the bias, the activation and the
+# next layer read it. Measured at the cart-pole preset (5 members x 7,000
+# rows x 200 units): fp32 in one piece 69.6 ms, in 1,536-row chunks 50.2 ms;
+# bf16 in one piece 26.0 ms, in 3,500-row chunks 18.8 ms (both ~6-7 MB).
+PLANNING_CHUNK_BYTES = 6 * 2**20
 
 
 class DynamicsModel(nn.Module):
@@ -145,11 +151,7 @@ class DynamicsModel(nn.Module):
         x = self.model_input(obs, action)
         if not planning:
             return self.ensemble(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
-        # fp32 activations of all members on all particles overflow the cache
-        # (5 x 7,000 x 200 floats at the cart-pole preset); row chunks of
-        # FP32_PLANNING_CHUNK keep them in it: 70 -> 47 ms per forward, measured.
-        # bf16 gains nothing from chunking, so it runs in one piece.
-        chunk = FP32_PLANNING_CHUNK if self.planning_dtype == torch.float32 else x.shape[0]
+        chunk = self.planning_chunk_rows()
         if x.shape[0] <= chunk:
             return self._plan_forward(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
         parts = [
@@ -157,6 +159,13 @@ class DynamicsModel(nn.Module):
             for i in range(0, x.shape[0], chunk)
         ]
         return torch.cat([m for m, _ in parts], dim=1), torch.cat([v for _, v in parts], dim=1)
+
+    def planning_chunk_rows(self) -> int:
+        """Rows per all-member planning forward: :data:`PLANNING_CHUNK_BYTES` of hidden activations."""
+        widths = [m.weight.shape[-1] for m in self.ensemble.modules() if isinstance(m, EnsembleLinear)]
+        width = max(widths, default=2 * self.obs_dim)
+        itemsize = torch.empty((), dtype=self.planning_dtype).element_size()
+        return max(256, PLANNING_CHUNK_BYTES // (self.ensemble_size * width * itemsize))
 
     def draw_assignment(self, num_particles: int, generator: torch.Generator) -> torch.Tensor:
         """A balanced random dealing of ``num_particles`` particles to the elites (padded perm).
@@ -249,7 +258,11 @@ class DynamicsModel(nn.Module):
         """
         if self.normalize_disagreement:
             member_means = member_means / self.target_scale
-        return member_means.var(dim=0, unbiased=True).mean(dim=-1)
+        # Written out rather than Tensor.var(dim=0): torch's var reduces over
+        # the leading dim of a (5, 7,000, 4) tensor with a slow strided kernel
+        # (5.3 ms, as long as a quarter of the bf16 forward); this is ~10x faster.
+        centered = member_means - member_means.mean(dim=0, keepdim=True)
+        return centered.square().sum(dim=0).mean(dim=-1) / (member_means.shape[0] - 1)
 
     @torch.no_grad()
     def disagreement(self, obs: torch.Tensor, action: torch.Tensor, chunk: int = 16384) -> torch.Tensor:

@@ -108,11 +108,20 @@ class GaussianEnsemble(nn.Module):
         the activation saves two full passes over memory per layer (measured
         1.4x on fp32 and 1.7x on bf16 at the cart-pole planner's shapes).
         """
+        # fp32: a plain bmm and an in-place bias add; reduced precision: baddbmm,
+        # which oneDNN runs with the bias as its C input (bf16 elementwise
+        # passes are the expensive part there). Measured at the cart-pole
+        # all-member shape (5 x 3,500 x 200), medians of interleaved rounds:
+        # bf16 21.5 -> 18.8 ms, fp32 52.4 vs 54.8 ms.
+        fuse_bias = x.dtype != torch.float32
         h = x
         for layer in self.hidden:
             weight, bias = (layer.weight, layer.bias) if members is None else (layer.weight[members], layer.bias[members])
-            h = torch.bmm(h, weight)
-            h += bias
+            if fuse_bias:
+                h = torch.baddbmm(bias, h, weight)
+            else:
+                h = torch.bmm(h, weight)
+                h += bias
             h = self.activation(h) if isinstance(self.activation, nn.ELU) else _INPLACE[type(self.activation)](h)
         weight, bias = (self.head.weight, self.head.bias) if members is None else (self.head.weight[members], self.head.bias[members])
         return torch.baddbmm(bias, h, weight)
