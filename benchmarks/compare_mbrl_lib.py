@@ -36,6 +36,7 @@ import benchlib
 import planning_speed as ps
 from mbexplore.config import ConfigError, ExperimentConfig
 from mbexplore.tasks import get_task
+from mbexplore.runner.allocator import keep_freed_memory
 
 PLAN_STEP = benchlib.BENCH_DIR / "mbrl_lib" / "plan_step.py"
 
@@ -52,6 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--precisions", default="fp32,bf16")
     p.add_argument("--epsilon", type=float, default=0.5)
     p.add_argument("--preset", default="thesis")
+    p.add_argument("--default-malloc", action="store_true",
+                   help="leave glibc malloc's thresholds as they are (mbexplore train raises them)")
     p.add_argument("--threads", type=int, default=None, help="torch threads, both sides (default: torch's own here)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
@@ -110,6 +113,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    if not args.default_malloc:
+        keep_freed_memory()  # as `mbexplore train` does (src/mbexplore/runner/allocator.py)
     python = mbrl_python(args)
     if not python.exists():
         print(f"compare_mbrl_lib: no mbrl-lib venv at {python}; run: bash benchmarks/mbrl_lib/setup_venv.sh",

@@ -59,6 +59,7 @@ from mbexplore.runner.build import (
     seeded_generator,
 )
 from mbexplore.tasks import TASKS, Task, get_task
+from mbexplore.runner.allocator import keep_freed_memory
 
 AGENTS = {"pets": "pets", "explore": "explore-random"}
 """Benchmark agent name -> config agent. Both explore-* agents plan with the same
@@ -86,6 +87,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--skip-flops", action="store_true")
     p.add_argument("--flop-reps", type=int, default=20, help="timed forwards / matmuls per FLOP case (default 20)")
     p.add_argument("--compile", action="store_true", help="also time torch.compile of the planning forward")
+    p.add_argument("--default-malloc", action="store_true",
+                   help="leave glibc malloc's thresholds as they are (mbexplore train raises them)")
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's own)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
     p.add_argument("--seed", type=int, default=0)
@@ -441,6 +444,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    if not args.default_malloc:
+        keep_freed_memory()  # as `mbexplore train` does (src/mbexplore/runner/allocator.py)
     info = benchlib.machine_info()
     tasks, skipped = available_tasks([t for t in args.tasks.split(",") if t], args.preset)
     for name, why in skipped.items():

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from mbexplore.config import AGENTS, ConfigError, ExperimentConfig, load_config, task_presets
+from mbexplore.runner.allocator import keep_freed_memory
 
 
 COMMAND_MODULES = ("mbexplore.analysis.commands", "mbexplore.render")
@@ -190,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         args.items = list(args.items) + extra
     handlers = {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}
     handler = handlers.get(args.command) or args.handler
+    keep_freed_memory()  # planning reuses freed memory instead of refaulting it (runner/allocator.py)
     return handler(args)
 
 

@@ -78,8 +78,10 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
     """
     import torch
 
+    from mbexplore.runner.allocator import keep_freed_memory
     from mbexplore.runner.api import resume_run, start_run
 
+    keep_freed_memory()
     torch.set_num_threads(max(1, int(job.threads)))
     directory = RunDirectory(job.run_dir)
     if directory.is_finished():

@@ -24,7 +24,7 @@ import math
 import torch
 from torch import nn
 
-from mbexplore.models.ensemble import EnsembleLinear, GaussianEnsemble
+from mbexplore.models.ensemble import EnsembleLinear, ForwardWorkspace, GaussianEnsemble
 from mbexplore.models.normalizer import Normalizer
 from mbexplore.tasks.base import ObsTransform
 
@@ -78,6 +78,7 @@ class DynamicsModel(nn.Module):
         # The copy is not a submodule, so it is neither trained nor checkpointed.
         self.planning_dtype = torch.float32
         self._planning_copy: list[GaussianEnsemble] = []
+        self._planning_workspace = ForwardWorkspace()
         # Per-dim std of the training targets (set by the trainer). With
         # `normalize_disagreement` the eq. 3.1 variance is taken over targets
         # divided by it, so no single large-scale dim dominates; the thesis
@@ -104,9 +105,11 @@ class DynamicsModel(nn.Module):
 
     def _plan_forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The ensemble forward used in planning, in ``planning_dtype``; outputs in fp32."""
+        # Other ensemble modules (tests' hand-set ones) take no workspace.
+        reuse = {"workspace": self._planning_workspace} if isinstance(self.ensemble, GaussianEnsemble) else {}
         if not self._planning_copy:
-            return self.ensemble(x, members)
-        mean, logvar = self._planning_copy[0](x.to(self.planning_dtype), members)
+            return self.ensemble(x, members, **reuse)
+        mean, logvar = self._planning_copy[0](x.to(self.planning_dtype), members, **reuse)
         return mean.float(), logvar.float()
 
     @property

@@ -24,6 +24,32 @@ _INPLACE = {
 }
 
 
+class ForwardWorkspace:
+    """Two reusable flat buffers for the hidden activations of inference forwards.
+
+    Planning runs the ensemble ~75 times per environment step on the same
+    shapes. Fresh multi-megabyte activations each time cost the kernel a page
+    fault per 4 KiB (measured at the cart-pole exploration preset: 1.9 GB of
+    newly faulted pages per step, 2.17 s per step against 1.54 s without them).
+    Layer ``i`` writes into buffer ``i % 2`` and reads the other, so a forward
+    allocates only its small output head.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def pair(self, numel: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Two flat buffers of at least ``numel`` elements (grown, never shrunk)."""
+        current = self._buffers
+        if current is None or current[0].numel() < numel or current[0].dtype != dtype or current[0].device != device:
+            self._buffers = (torch.empty(numel, dtype=dtype, device=device),
+                             torch.empty(numel, dtype=dtype, device=device))
+        return self._buffers
+
+    def clear(self) -> None:
+        self._buffers = None
+
+
 class EnsembleLinear(nn.Module):
     """``B`` independent affine maps applied at once: (B, N, in) -> (B, N, out)."""
 
@@ -85,22 +111,29 @@ class GaussianEnsemble(nn.Module):
     def learn_logvar_bounds(self) -> bool:
         return self.min_logvar.requires_grad
 
-    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: (B', N, in) with B' = B, or B' = len(members) -> mean, logvar: (B', N, out)."""
+    def forward(
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (B', N, in) with B' = B, or B' = len(members) -> mean, logvar: (B', N, out).
+
+        ``workspace`` (inference only) holds the hidden activations between calls.
+        """
         if torch.is_grad_enabled():
             h = x
             for layer in self.hidden:
                 h = self.activation(layer(h, members))
             out = self.head(h, members)
         else:
-            out = self._inference_forward(x, members)
+            out = self._inference_forward(x, members, workspace)
         mean, raw_logvar = out[..., : self.out_size], out[..., self.out_size :]
         # Soft clamp (PETS A.1): smooth, so gradients still flow near the bounds.
         logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
         return mean, logvar
 
-    def _inference_forward(self, x: torch.Tensor, members: torch.Tensor | None) -> torch.Tensor:
+    def _inference_forward(
+        self, x: torch.Tensor, members: torch.Tensor | None, workspace: ForwardWorkspace | None = None
+    ) -> torch.Tensor:
         """The same layers without autograd, bias and activation applied in place.
 
         Planning calls this tens of times per environment step on tens of
@@ -114,13 +147,22 @@ class GaussianEnsemble(nn.Module):
         # all-member shape (5 x 3,500 x 200), medians of interleaved rounds:
         # bf16 21.5 -> 18.8 ms, fp32 52.4 vs 54.8 ms.
         fuse_bias = x.dtype != torch.float32
+        batch, rows = x.shape[0], x.shape[1]
+        buffers = None
+        if workspace is not None:
+            widest = max(layer.weight.shape[-1] for layer in self.hidden)
+            buffers = workspace.pair(batch * rows * widest, x.dtype, x.device)
         h = x
-        for layer in self.hidden:
+        for i, layer in enumerate(self.hidden):
             weight, bias = (layer.weight, layer.bias) if members is None else (layer.weight[members], layer.bias[members])
+            out = None
+            if buffers is not None:
+                width = weight.shape[-1]
+                out = buffers[i % 2][: batch * rows * width].view(batch, rows, width)
             if fuse_bias:
-                h = torch.baddbmm(bias, h, weight)
+                h = torch.baddbmm(bias, h, weight, out=out) if out is not None else torch.baddbmm(bias, h, weight)
             else:
-                h = torch.bmm(h, weight)
+                h = torch.bmm(h, weight, out=out) if out is not None else torch.bmm(h, weight)
                 h += bias
             h = self.activation(h) if isinstance(self.activation, nn.ELU) else _INPLACE[type(self.activation)](h)
         weight, bias = (self.head.weight, self.head.bias) if members is None else (self.head.weight[members], self.head.bias[members])
