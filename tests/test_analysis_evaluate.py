@@ -159,3 +159,55 @@ def test_uncertainty_bad_input(tmp_path, capsys):
     assert main(["uncertainty", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not a run directory" in err[0]
+
+
+@pytest.fixture(scope="module")
+def explore_run(trained_run):
+    """A 260-step explore-random run beside ``trained_run``; its D_unc was collected at the first training."""
+    from conftest import run_cli
+
+    run = trained_run.parents[1] / "explore-random" / "seed_1"
+    result = run_cli("train", "cartpole", "--agent", "explore-random", "--seed", "1", "--preset", "tiny", "--steps", "260",
+                     "--quiet", "--threads", "1", "--out", str(run), "train.freq_model_checkpoint=100",
+                     "planner.population_size=30", "planner.num_particles=5")
+    assert result.returncode == 0, result.stderr
+    return run
+
+
+@pytest.mark.slow
+def test_uncertainty_on_an_exploration_runs_d_unc(trained_run, explore_run, tmp_path):
+    """PETS's checkpoints scored on the D_unc the exploration run measured itself on (issue 3)."""
+    data_dir = tmp_path / "data"
+    assert main(["uncertainty", str(trained_run), str(explore_run), "--d-unc-of", str(explore_run),
+                 "--data-dir", str(data_dir), "--quiet"]) == 0
+    state = torch.load(explore_run / "checkpoints" / "state.pt", weights_only=False)
+    d_unc = state["exploration"]["d_unc"]
+    (saved,) = data_dir.glob("d_unc_cartpole_explore-random_seed_1_step_260.npz")
+    with np.load(saved) as data:
+        np.testing.assert_array_equal(data["obs"], d_unc["obs"])
+    obs, action = torch.as_tensor(d_unc["obs"]), torch.as_tensor(d_unc["action"])
+    for run in (trained_run, explore_run):
+        columns, rows = read_rows(run / "checkpoint_uncertainty_d_unc.csv")
+        assert tuple(columns) == CHECKPOINT_UNCERTAINTY_COLUMNS
+        assert [r["checkpoint"] for r in rows] == ["200", "260"]
+        config = load_run_config(run / "config.yaml")
+        for row in rows:
+            model = load_checkpoint_model(config, get_task("cartpole", config.train.trial_length),
+                                          run / "checkpoints" / f"model_{int(row['checkpoint']):08d}.pt", torch.device("cpu"))
+            with torch.no_grad():
+                members = model.predict_all_members(obs, action)[0]
+            expected = members.var(dim=0, unbiased=True).mean(dim=-1).double().mean()
+            assert float(row["model_uncertainty"]) == pytest.approx(float(expected), rel=1e-6)
+            assert int(row["dataset_size"]) == len(obs)
+    # The exploration run's own last eq. 3.4 value was computed by its final model on this D_unc.
+    with open(explore_run / "uncertainty.csv") as f:
+        last = list(csv.DictReader(f))[-1]
+    _, own = read_rows(explore_run / "checkpoint_uncertainty_d_unc.csv")
+    assert float(own[-1]["model_uncertainty"]) == pytest.approx(float(last["model_uncertainty"]), rel=1e-5)
+
+
+def test_d_unc_of_a_pets_run_is_one_clear_error(trained_run, tmp_path, capsys):
+    assert main(["uncertainty", str(trained_run), "--d-unc-of", str(trained_run), "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds no D_unc" in err[0], err
+    assert not list(tmp_path.iterdir())

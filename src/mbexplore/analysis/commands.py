@@ -1,7 +1,7 @@
 """The analysis subcommands of ``mbexplore`` (loaded by :data:`mbexplore.cli.COMMAND_MODULES`).
 
     mbexplore evaluate RUN_DIR... [--checkpoint STEP|all|final] [--episodes N] [--task VARIANT] [--seed S] [planner.key=value ...]
-    mbexplore uncertainty RUN_DIR... [--data-dir DIR]
+    mbexplore uncertainty RUN_DIR... [--data-dir DIR] [--d-unc-of EXPLORE_RUN]
     mbexplore sweep --tasks T... --agents A... --seeds S... --out RUN_ROOT [--backend local|ray] [key=value ...]
     mbexplore plot RUN_ROOT --out DIR [--x train|total] [--no-reference] [--reference-dir PATH]
     mbexplore report RUN_ROOT --out report.html [--x train|total] [--no-reference] [--reference-dir PATH]
@@ -101,8 +101,10 @@ def cmd_uncertainty(args) -> int:
             raise AnalysisError(f"--trajectories must be >= 1 (got {args.trajectories})")
         _set_threads(args)
         runs = _load_runs(paths)
+        source = _load_runs([args.d_unc_of])[0] if args.d_unc_of else None
         checkpoint_uncertainties(runs, data_dir=args.data_dir, trajectories=args.trajectories,
-                                 data_seed=args.data_seed, device=args.device, report=lambda line: _say(args, line))
+                                 data_seed=args.data_seed, device=args.device, report=lambda line: _say(args, line),
+                                 d_unc_of=source)
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     return 0
@@ -263,6 +265,9 @@ def register(subparsers) -> None:
     uncertainty.add_argument("--trajectories", type=int, default=10,
                              help="random-policy trials in a newly collected dataset (default 10)")
     uncertainty.add_argument("--data-seed", type=int, default=0, help="seed of a newly collected dataset (default 0)")
+    uncertainty.add_argument("--d-unc-of", metavar="RUN_DIR",
+                             help="score on this exploration run's D_unc (its last saved one) instead; "
+                                  "writes checkpoint_uncertainty_d_unc.csv")
     uncertainty.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     uncertainty.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     uncertainty.add_argument("--quiet", action="store_true")

@@ -100,6 +100,33 @@ def load_or_collect_dataset(
     return UncertaintyDataset(path, arrays["obs"], arrays["action"], arrays["next_obs"]), True
 
 
+D_UNC_FILE = "checkpoint_uncertainty_d_unc.csv"
+
+
+def d_unc_dataset(source: RunRecord, data_dir: Path) -> UncertaintyDataset:
+    """The D_unc an exploration run held at its last saved state, kept as an ``.npz`` in ``data_dir``.
+
+    Scoring other runs' checkpoints on it compares their models on exactly
+    the data the exploration run measured its own eq. 3.4 uncertainty on
+    (issue 3: PETS's uncertainty next to the exploration agents').
+    """
+    state_path = source.directory.state_path
+    if not state_path.is_file():
+        raise AnalysisError(f"{source.path} has no saved training state ({state_path})")
+    state = torch.load(state_path, map_location="cpu", weights_only=False)
+    d_unc = (state.get("exploration") or {}).get("d_unc")
+    if d_unc is None:
+        raise AnalysisError(f"{source.path} holds no D_unc (only explore-random and explore-policy runs collect one)")
+    name = f"d_unc_{dataset_file_name(source.task)[:-4]}_{source.agent}_seed_{source.seed}_step_{state['env_step']}.npz"
+    path = data_dir / name
+    obs, action = np.asarray(d_unc["obs"], dtype=np.float32), np.asarray(d_unc["action"], dtype=np.float32)
+    if not path.is_file():
+        buffer = io.BytesIO()
+        np.savez(buffer, obs=obs, action=action, source=np.asarray(str(source.path)), env_step=np.asarray(state["env_step"]))
+        atomic_write_bytes(path, buffer.getvalue())
+    return UncertaintyDataset(path, obs, action, np.empty((0, obs.shape[1]), dtype=np.float32))
+
+
 def model_uncertainty(model, dataset: UncertaintyDataset, device: torch.device) -> float:
     """Eq. 3.4: the mean over the dataset of the eq. 3.1 disagreement (as the training loop computes it)."""
     obs = torch.as_tensor(dataset.obs, device=device)
@@ -118,9 +145,12 @@ def checkpoint_uncertainties(
     data_seed: int = 0,
     device: str = "auto",
     report: Callable[[str], None] | None = None,
+    d_unc_of: RunRecord | None = None,
 ) -> dict[Path, list[dict]]:
     """Score every checkpoint of every run; writes ``checkpoint_uncertainty.csv`` in each run.
 
+    With ``d_unc_of`` (an exploration run of the same task), the dataset is
+    that run's D_unc instead, and the rows go to :data:`D_UNC_FILE`.
     Everything is checked (tasks, checkpoints, the device) before any
     dataset is collected or any file written.
     """
@@ -139,6 +169,16 @@ def checkpoint_uncertainties(
         # Runs trained on a reward variant (<task>:<variant>) share their task's dynamics, so its data.
         base = run.task.partition(":")[0]
         dynamics_of.setdefault(base, tasks[run.task] if base == run.task else get_task(base, run.config.train.trial_length))
+    if d_unc_of is not None:
+        source_task = d_unc_of.task.partition(":")[0]
+        if set(dynamics_of) != {source_task}:
+            others = sorted(set(dynamics_of) - {source_task})
+            raise AnalysisError(f"--d-unc-of {d_unc_of.path} holds {source_task} data; the runs include {', '.join(others)}")
+        data_dir.mkdir(parents=True, exist_ok=True)
+        dataset = d_unc_dataset(d_unc_of, data_dir)
+        if report is not None:
+            report(f"D_unc of {d_unc_of.label}: {len(dataset)} transitions -> {dataset.path}")
+        return _score_checkpoints(runs, {source_task: dataset}, tasks, where, D_UNC_FILE, report)
     datasets = {}
     for name, task in dynamics_of.items():
         try:
@@ -148,6 +188,17 @@ def checkpoint_uncertainties(
         if report is not None:
             verb = "collected" if collected else "reusing"
             report(f"{verb} {len(datasets[name])} random-policy transitions of {name}: {datasets[name].path}")
+    return _score_checkpoints(runs, datasets, tasks, where, "checkpoint_uncertainty.csv", report)
+
+
+def _score_checkpoints(
+    runs: Sequence[RunRecord],
+    datasets: dict[str, UncertaintyDataset],
+    tasks: dict[str, Task],
+    where: torch.device,
+    file_name: str,
+    report: Callable[[str], None] | None,
+) -> dict[Path, list[dict]]:
     written = {}
     for run in runs:
         dataset = datasets[run.task.partition(":")[0]]
@@ -160,8 +211,8 @@ def checkpoint_uncertainties(
                 "dataset": str(dataset.path),
                 "dataset_size": len(dataset),
             })
-        write_csv(run.path / "checkpoint_uncertainty.csv", CHECKPOINT_UNCERTAINTY_COLUMNS, rows)
+        write_csv(run.path / file_name, CHECKPOINT_UNCERTAINTY_COLUMNS, rows)
         written[run.path] = rows
         if report is not None:
-            report(f"{run.label}: {len(rows)} checkpoints -> {run.path / 'checkpoint_uncertainty.csv'}")
+            report(f"{run.label}: {len(rows)} checkpoints -> {run.path / file_name}")
     return written
