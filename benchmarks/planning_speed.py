@@ -301,6 +301,7 @@ def flops_cases(task: Task, args) -> tuple[list[dict], list[dict]]:
     for precision in args.precisions.split(","):
         dtype = PLANNING_DTYPES[precision]
         ensemble = copy.deepcopy(model.ensemble).to(dtype).requires_grad_(False)
+        model.set_planning_dtype(dtype)
         for shape, rows_per_member in ensemble_shapes(cfg).items():
             if shape == "explore" and "explore" not in args.agents.split(","):
                 continue
@@ -308,12 +309,23 @@ def flops_cases(task: Task, args) -> tuple[list[dict], list[dict]]:
             rows = members * rows_per_member
             subset = None if members == d.ensemble_size else torch.arange(members, device=device)
             x = torch.randn(members, rows_per_member, in_size, generator=gen).to(device=device, dtype=dtype)
+            # The forward as the planner calls it: PETS's grouped members
+            # (DynamicsModel._plan_forward), exploration's all-member forward in
+            # its cache-sized row chunks (predict_all_members); both with the
+            # planning workspace, input normalization and the log-variance clamp.
+            if shape == "pets":
+                xp = x.float()
+                planning_forward = lambda: model._plan_forward(xp, subset)  # noqa: E731
+            else:
+                obs = torch.randn(rows_per_member, task.obs_dim, generator=gen).to(device)
+                act = torch.randn(rows_per_member, task.action_dim, generator=gen).to(device)
+                planning_forward = lambda: model.predict_all_members(obs, act, planning=True)  # noqa: E731
             a = torch.randn(rows, h, generator=gen).to(device=device, dtype=dtype)
             w = torch.randn(h, h, generator=gen).to(device=device, dtype=dtype)
             ab = a.view(members, rows_per_member, h)
             wb = torch.randn(members, h, h, generator=gen).to(device=device, dtype=dtype)
             with torch.inference_mode():
-                t_ens = statistics.median(time_call(lambda: ensemble(x, subset), args.flop_reps, device))
+                t_ens = statistics.median(time_call(planning_forward, args.flop_reps, device))
                 t_mm = statistics.median(time_call(lambda: torch.mm(a, w), args.flop_reps, device))
                 t_bmm = statistics.median(time_call(lambda: torch.bmm(ab, wb), args.flop_reps, device))
             ens_flops, mm_flops = flops_per_row * rows, 2 * rows * h * h
@@ -494,8 +506,10 @@ def main(argv=None) -> int:
         sections.append("Model training, one epoch (`EnsembleTrainer.fit`, num_epochs=1, random data)\n\n"
                         + training_table(report["training"]))
     if report["flops"]:
-        sections.append("Ensemble forward (`GaussianEnsemble.forward`, inference mode) against a plain matmul "
-                        "of the same dtype and rows x hidden x hidden size\n\n" + flops_table(report["flops"]))
+        sections.append("Planning forward of the ensemble (pets: `DynamicsModel._plan_forward` on grouped members; "
+                        "explore: `predict_all_members` in its row chunks; inference mode, planning workspace) "
+                        "against a plain matmul of the same dtype and rows x hidden x hidden size\n\n"
+                        + flops_table(report["flops"]))
     if report["compile"]:
         sections.append("torch.compile of the planning forward (reported only; not used by the library)\n\n"
                         + compile_table(report["compile"]))

@@ -173,9 +173,10 @@ def test_step_ignores_non_elite_members():
 def _recording_step(model: DynamicsModel, calls: list) -> None:
     original = model.step
 
-    def step(obs, action, generator, assignment=None, with_disagreement=False):
+    def step(obs, action, generator, assignment=None, with_disagreement=False, repeats=1):
         calls.append(assignment)
-        return original(obs, action, generator, assignment=assignment, with_disagreement=with_disagreement)
+        return original(obs, action, generator, assignment=assignment, with_disagreement=with_disagreement,
+                        repeats=repeats)
 
     model.step = step  # instance attribute shadows the method
 
@@ -311,3 +312,32 @@ def test_expectation_disagreement():
     with torch.no_grad():
         mean, _ = model.predict_all_members(obs, act)
     torch.testing.assert_close(dis, mean.var(dim=0, unbiased=True).mean(dim=-1))
+
+
+@pytest.mark.parametrize("propagation", ["random_model", "fixed_model", "expectation"])
+@pytest.mark.parametrize("with_disagreement", [False, True])
+@pytest.mark.parametrize("num_elites", [None, 3])
+def test_repeated_rows_are_computed_once_with_the_same_result(propagation, with_disagreement, num_elites):
+    """`repeats` (the planner's first step) runs the members once per group of identical rows;
+    every particle still gets its own member and noise, so the result is that of the plain step."""
+    model = _model(propagation=propagation, num_elites=num_elites)
+    candidates, particles = 7, 4
+    obs = torch.randn(1, OBS, generator=_gen(0)).expand(candidates * particles, -1)
+    action = (torch.rand(candidates, ACT, generator=_gen(1)) * 2 - 1).repeat_interleave(particles, dim=0)
+    assignment = model.draw_assignment(candidates * particles, _gen(2)) if propagation == "fixed_model" else None
+    plain, plain_var = model.step(obs, action, _gen(3), assignment=assignment, with_disagreement=with_disagreement)
+    once, once_var = model.step(obs, action, _gen(3), assignment=assignment, with_disagreement=with_disagreement,
+                                repeats=particles)
+    torch.testing.assert_close(once, plain, rtol=1e-5, atol=1e-6)
+    if with_disagreement:
+        torch.testing.assert_close(once_var, plain_var, rtol=1e-5, atol=1e-8)
+    else:
+        assert once_var is None and plain_var is None
+    if propagation != "expectation":  # the particles of a group differ (members, noise)
+        assert not torch.allclose(once[0], once[1])
+
+
+def test_repeats_must_divide_the_rows():
+    model = _model()
+    with pytest.raises(ValueError, match="groups of 4"):
+        model.step(torch.zeros(6, OBS), torch.zeros(6, ACT), _gen(0), repeats=4)

@@ -57,7 +57,7 @@ def test_termination_masks_later_rewards(propagation):
 class _ActionDrivenModel(DynamicsModel):
     """Deterministic transition obs[0] <- obs[0] + action[0]; disagreement 0.5 when asked."""
 
-    def step(self, obs, action, generator, assignment=None, with_disagreement=False):
+    def step(self, obs, action, generator, assignment=None, with_disagreement=False, repeats=1):
         next_obs = obs.clone()
         next_obs[:, 0] += action[:, 0]
         disagreement = torch.full((obs.shape[0],), 0.5) if with_disagreement else None

@@ -204,6 +204,7 @@ class DynamicsModel(nn.Module):
         generator: torch.Generator,
         assignment: torch.Tensor | None = None,
         with_disagreement: bool = False,
+        repeats: int = 1,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Sample next observations for a batch of particles.
 
@@ -216,26 +217,37 @@ class DynamicsModel(nn.Module):
                 means per particle. The same all-member forward then also gives each
                 particle's own member's output, so this costs B evaluations per
                 particle, not B + 1.
+            repeats: the rows come in consecutive groups of ``repeats`` identical
+                ``(obs, action)`` pairs (the planner's first model step: every
+                particle of a candidate starts from the current state). The members
+                then run once per group, not once per particle: B x N / repeats
+                member evaluations instead of N (or B x N with the disagreement).
+                What is computed is unchanged; each particle still gets its own
+                member and its own noise.
 
         Returns:
             next_obs (N, O), and the disagreement (N,) or None.
         """
         n = obs.shape[0]
+        if repeats > 1 and n % repeats:
+            raise ValueError(f"{n} rows do not form groups of {repeats}")
         if self.propagation == "expectation":
-            mean, _ = self.predict_all_members(obs, action, planning=True)
-            prediction = mean[self.elites].mean(dim=0)
-            disagreement = self.disagreement_of(mean) if with_disagreement else None
+            mean, _ = self.predict_all_members(obs[::repeats], action[::repeats], planning=True)
+            prediction = mean[self.elites].mean(dim=0).repeat_interleave(repeats, dim=0)
+            disagreement = self.disagreement_of(mean).repeat_interleave(repeats) if with_disagreement else None
             return self.to_next_obs(obs, prediction), disagreement
 
         if assignment is None:
             assignment = self.draw_assignment(n, generator)
         disagreement = None
-        if with_disagreement:
-            mean_all, logvar_all = self.predict_all_members(obs, action, planning=True)
-            member = self.member_of_particle(assignment, n).view(1, n, 1).expand(1, n, self.obs_dim)
-            mean = mean_all.gather(0, member).squeeze(0)
-            logvar = logvar_all.gather(0, member).squeeze(0)
-            disagreement = self.disagreement_of(mean_all)
+        if with_disagreement or repeats > 1:
+            # (B, N / repeats, O): every member on every distinct input.
+            mean_all, logvar_all = self.predict_all_members(obs[::repeats], action[::repeats], planning=True)
+            member = self.member_of_particle(assignment, n)
+            group = torch.arange(n, device=obs.device) // repeats
+            mean, logvar = mean_all[member, group], logvar_all[member, group]
+            if with_disagreement:
+                disagreement = self.disagreement_of(mean_all).repeat_interleave(repeats)
         else:
             x = self.model_input(obs, action)
             padded = assignment.numel()
