@@ -255,3 +255,19 @@ def test_chunked_all_member_forward_matches_one_piece(monkeypatch):
     fused, var = model.step(obs, action, torch.Generator().manual_seed(3), with_disagreement=True)
     torch.testing.assert_close(fused, grouped, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(var, model.disagreement(obs, action), rtol=1e-5, atol=1e-8)
+
+
+def test_resume_state_is_saved_after_every_training(tmp_path):
+    """A kill loses at most freq_train_model steps: the full state follows every training;
+    model snapshots still come only every freq_model_checkpoint steps."""
+    overrides = [o for o in SMALL if not o.startswith("train.freq_model_checkpoint")]
+    config = load_config("cartpole", "explore-random", preset="tiny",
+                         overrides=[*overrides, "train.freq_model_checkpoint=200"])
+    directory = RunDirectory(tmp_path / "run")
+    directory.path.mkdir()
+    TrainingRun(config, directory).run(progress=False, until=270)
+    state = torch.load(directory.state_path, weights_only=False)
+    assert state["env_step"] == 250  # the last training, not the last model checkpoint (200)
+    assert [step for step, _ in directory.model_checkpoints()] == [200]
+    resumed = TrainingRun(config, directory)
+    assert resumed.load_checkpoint() and resumed.env_step == 250

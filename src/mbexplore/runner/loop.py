@@ -190,10 +190,15 @@ class TrainingRun:
         # freq_train_model steps: the model the next action plans with, and the
         # one the checkpoint at this step holds.
         since_random = self.env_step - cfg.random_steps
-        if self.uses_model and since_random >= 0 and since_random % cfg.freq_train_model == 0:
+        trained = self.uses_model and since_random >= 0 and since_random % cfg.freq_train_model == 0
+        if trained:
             self.train_model()
-        if self.env_step % cfg.freq_model_checkpoint == 0 or self.env_step == cfg.num_steps:
-            self.save_checkpoint()
+        at_checkpoint = self.env_step % cfg.freq_model_checkpoint == 0 or self.env_step == cfg.num_steps
+        # The resume state is also saved after every training, so a killed run
+        # redoes at most freq_train_model steps, not freq_model_checkpoint
+        # (10,000 on the MuJoCo presets: hours of planning).
+        if at_checkpoint or trained:
+            self.save_checkpoint(model_snapshot=at_checkpoint)
         if not random_phase:
             bar.set_postfix_str(self._postfix(agent.last_planning_time), refresh=False)
 
@@ -340,9 +345,9 @@ class TrainingRun:
             "model": self.model.state_dict(),
         }
 
-    def save_checkpoint(self) -> None:
-        """Model snapshot for analysis, then the full state for resume (both atomic)."""
-        if self.uses_model and self.model_trainings > 0:
+    def save_checkpoint(self, model_snapshot: bool = True) -> None:
+        """Model snapshot for analysis (optional), then the full state for resume (both atomic)."""
+        if model_snapshot and self.uses_model and self.model_trainings > 0:
             atomic_torch_save(self.run_dir.model_checkpoint_path(self.env_step), self.model_state())
         state = {
             "version": CHECKPOINT_VERSION,
