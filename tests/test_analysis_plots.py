@@ -63,7 +63,7 @@ def test_training_return_is_mean_and_std_over_seeds_with_thesis_curves(run_root,
                              delimiter=",", names=True)
         first_ends.append(rows["env_step"][0] + 200)
     assert thesis.reference and thesis.num_seeds == 3
-    assert thesis.x[0] == min(first_ends) and thesis.x[-1] <= 1400
+    assert thesis.x[0] == min(first_ends) and thesis.x[-1] == 1400  # every thesis seed ran past our 1,400
 
     smoothed = plot_training_return("cartpole", by_agent, "train", None, smoothing=3.0)
     assert [line.get_label() for line in smoothed.axes.get_lines()] == ["pets", "explore-random"]

@@ -125,6 +125,7 @@ def aggregate(
     interpolate: bool = True,
     points: int = GRID_POINTS,
     smoothing: float = 0.0,
+    upper: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Mean and std over seeds of curves ``(x, y)`` on a common grid.
 
@@ -133,7 +134,8 @@ def aggregate(
     interpolated onto it; otherwise the seeds must share their x values (as
     trainings and checkpoints do) and the grid is those values, kept only where
     every seed has one. ``smoothing`` > 0 applies a Gaussian filter of that
-    standard deviation (in grid points) to the mean and the std.
+    standard deviation (in grid points) to the mean and the std. ``upper``
+    caps the interpolated grid's last x.
     """
     curves = [(np.asarray(x, float), np.asarray(y, float)) for x, y in curves]
     curves = [(x[np.isfinite(y)], y[np.isfinite(y)]) for x, y in curves]
@@ -143,6 +145,8 @@ def aggregate(
     if interpolate:
         low = min(x[0] for x, _ in curves)
         high = min(x[-1] for x, _ in curves)
+        if upper is not None:
+            high = min(high, upper)
         grid = np.array([high]) if high <= low else np.linspace(low, high, points)
         values = np.stack([np.interp(grid, x, y) for x, y in curves])
     else:
@@ -227,8 +231,17 @@ def plot_training_return(
 
 
 def _add_reference_curve(ax, result: "PlotResult", agent: str, seeds, x_max: float, **aggregate_options) -> None:
-    """The thesis's seeds of ``agent``, cut at our runs' last x, as one dashed mean ± std curve."""
-    seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in seeds]
+    """The thesis's seeds of ``agent``, cut at our runs' last x, as one dashed mean ± std curve.
+
+    Interpolated curves keep each seed's first point past ``x_max`` too, so
+    the mean reaches ``x_max`` even where a seed's episode ends straddle it
+    (runs still in progress stop between the thesis's episode ends).
+    """
+    if aggregate_options.get("interpolate", True):
+        seeds = [(x[: np.searchsorted(x, x_max) + 1], y[: np.searchsorted(x, x_max) + 1]) for x, y in seeds]
+        aggregate_options = {**aggregate_options, "upper": x_max}
+    else:
+        seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in seeds]
     summary = aggregate(seeds, **aggregate_options)
     if summary is None:
         return
