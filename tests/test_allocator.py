@@ -33,8 +33,10 @@ def _faults(mode: str) -> int:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_freed_memory_is_reused_without_page_faults():
-    # Fresh memory faults once per 4 KiB page: up to 20 x 4 x 4,096 by default.
-    # (In about one process of six the heap happens to lie where glibc cannot
-    # trim it and nothing faults; up to five tries keep that from failing the test.)
-    assert any(_faults("default") > 20 * 4096 for _ in range(5))
     assert _faults("keep") < 1000
+    # The premise: by default, fresh memory faults once per 4 KiB page, up to
+    # 20 x 4 x 4,096 times. In about one process of six here the heap happens
+    # to lie where glibc cannot trim it and nothing faults, so up to five tries;
+    # a C library that never trims has nothing to show, and the test says so.
+    if not any(_faults("default") > 20 * 4096 for _ in range(5)):
+        pytest.skip("this C library kept the freed memory by default too")
