@@ -29,8 +29,9 @@ class ForwardWorkspace:
 
     Planning runs the ensemble ~75 times per environment step on the same
     shapes. Fresh multi-megabyte activations each time cost the kernel a page
-    fault per 4 KiB (measured at the cart-pole exploration preset: 1.9 GB of
-    newly faulted pages per step, 2.17 s per step against 1.54 s without them).
+    fault per 4 KiB (measured at the cart-pole exploration preset, bf16: 1.9 GB
+    of newly faulted pages per environment step; this workspace and
+    ``runner/allocator.py`` together took a step from 2.17 to 1.64 s).
     Layer ``i`` writes into buffer ``i % 2`` and reads the other, so a forward
     allocates only its small output head.
     """
@@ -45,9 +46,6 @@ class ForwardWorkspace:
             self._buffers = (torch.empty(numel, dtype=dtype, device=device),
                              torch.empty(numel, dtype=dtype, device=device))
         return self._buffers
-
-    def clear(self) -> None:
-        self._buffers = None
 
 
 class EnsembleLinear(nn.Module):
