@@ -1,0 +1,147 @@
+"""The thesis's whole cart-pole experiment, timed: agents x seeds x steps in one `mbexplore sweep`.
+
+    .venv/bin/python benchmarks/whole_experiment.py --record            # icem + bf16, 3 agents x 3 seeds x 3,000
+    .venv/bin/python benchmarks/whole_experiment.py --preset thesis --override planner.precision=fp32
+    .venv/bin/python benchmarks/whole_experiment.py --preset tiny --steps 300 --seeds 0 \\
+        --agents pets,explore-random                                    # smoke
+
+Issue 6 asks for the thesis's cart-pole experiment (pets, explore-random,
+explore-policy x 3 seeds x 3,000 steps; about 50 hours with the thesis's code
+on the 2-core development CPU, ``--thesis-hours``) in at least 20x less wall
+time, with returns no worse than the thesis's. This script starts
+``python -m mbexplore sweep --tasks cartpole ...`` under a fresh run root,
+times it from start to exit, then scores every agent at the thesis's marks
+exactly as ``mbexplore report`` does (mean return of the episodes that ended
+in the window before the mark, mean over seeds) next to the thesis's own runs.
+
+The default preset is the one we recommend for speed: ``icem`` (8.5x fewer
+model evaluations per step than the thesis's CEM) with bf16 planning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import benchlib
+from mbexplore.analysis.reference import ReferenceRuns, find_reference_dir
+from mbexplore.analysis.report import mark_table
+from mbexplore.analysis.runs import discover_runs, group_runs
+
+TASK = "cartpole"
+THESIS_HOURS = 50.0  # issue 6: the thesis's code, this experiment, the 2-core development CPU
+TARGET_SPEEDUP = 20.0
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="icem", help="task preset for every run (default icem)")
+    p.add_argument("--agents", default="pets,explore-random,explore-policy")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", type=int, default=None, help="train.num_steps (default: the preset's)")
+    p.add_argument("--workers", type=int, default=None, help="sweep --workers (default: the sweep's own)")
+    p.add_argument("--override", action="append", default=None, metavar="KEY=VALUE",
+                   help="config override for every run (default: planner.precision=bf16); repeatable")
+    p.add_argument("--thesis-hours", type=float, default=THESIS_HOURS,
+                   help=f"the thesis code's wall time for this experiment (default {THESIS_HOURS:g})")
+    p.add_argument("--keep", metavar="DIR", help="run root to keep (must not exist yet); default a temporary one")
+    benchlib.add_record_args(p)
+    args = p.parse_args(argv)
+    if args.override is None:
+        args.override = ["planner.precision=bf16"]
+    return args
+
+
+def sweep_command(args, root: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "mbexplore", "sweep", "--tasks", TASK,
+           "--agents", *[a for a in args.agents.split(",") if a],
+           "--seeds", *[s for s in args.seeds.split(",") if s],
+           "--out", str(root), "--preset", args.preset, "--refresh", "60"]
+    if args.steps is not None:
+        cmd += ["--steps", str(args.steps)]
+    if args.workers is not None:
+        cmd += ["--workers", str(args.workers)]
+    return cmd + list(args.override)
+
+
+def returns_table(root: Path) -> tuple[str, list[dict]]:
+    """The report's marks table on the training-step axis, as markdown and as plain rows."""
+    runs = discover_runs(root)
+    by_agent = group_runs(runs)[TASK]
+    table = mark_table(TASK, by_agent, "train", ReferenceRuns(find_reference_dir()))
+    header = ["mark (thesis count)", "training step"]
+    for agent in table.agents:
+        header += [f"{agent}: mean ± std", f"thesis: {agent}"]
+    rows, plain = [], []
+    for row in table.rows:
+        line = [row.mark.label, row.step]
+        for agent in table.agents:
+            cell = row.cells.get(agent)
+            line.append("-" if cell is None else f"{cell.mean:.1f} ± {cell.std:.1f} (n={cell.n})")
+            thesis = row.thesis.get(agent)
+            line.append("-" if thesis is None else f"{thesis:.1f}")
+            plain.append({"mark": row.mark.label, "agent": agent,
+                          "mean": None if cell is None else cell.mean, "thesis": thesis})
+        rows.append(line)
+    return benchlib.markdown_table(header, rows), plain
+
+
+def verdict(plain: list[dict]) -> str:
+    """Ours against the thesis at the last mark where both have a value, per agent."""
+    lines = []
+    for agent in dict.fromkeys(r["agent"] for r in plain):
+        both = [r for r in plain if r["agent"] == agent and r["mean"] is not None and r["thesis"] is not None]
+        if both:
+            last = both[-1]
+            word = "no worse than" if last["mean"] >= last["thesis"] else "below"
+            lines.append(f"- {agent} at mark {last['mark']}: {last['mean']:.1f}, {word} the thesis's {last['thesis']:.1f}")
+    return "\n".join(lines) if lines else "(no mark with both ours and the thesis's value)"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.keep and Path(args.keep).exists():
+        print(f"--keep {args.keep} exists already; the experiment needs a fresh run root", file=sys.stderr)
+        return 2
+    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="mbexplore-experiment-")) / "runs"
+    info = benchlib.machine_info()
+    cmd = sweep_command(args, root)
+    print(" ".join(cmd), file=sys.stderr)
+    start = time.perf_counter()
+    result = subprocess.run(cmd)
+    wall_s = time.perf_counter() - start
+    try:
+        if result.returncode != 0:
+            print(f"the sweep failed (exit {result.returncode}) after {wall_s:.0f} s", file=sys.stderr)
+            return 1
+        table, plain = returns_table(root)
+    finally:
+        if not args.keep:
+            shutil.rmtree(root.parent, ignore_errors=True)
+    speedup = args.thesis_hours * 3600.0 / wall_s
+    agents = {a for a in args.agents.split(",") if a}
+    whole = (agents >= {"pets", "explore-random", "explore-policy"} and len([x for x in args.seeds.split(",") if x]) >= 3
+             and (args.steps is None or args.steps >= 3000))
+    met = ("met" if speedup >= TARGET_SPEEDUP else "not met") if whole else "n/a: not the whole experiment"
+    body = (f"The cart-pole experiment as one sweep: `{' '.join(cmd[3:])}`\n\n"
+            f"Wall time {wall_s:.0f} s ({wall_s / 3600:.2f} h); the thesis's code: about {args.thesis_hours:g} h, "
+            f"so {speedup:.1f}x (issue 6 target >= {TARGET_SPEEDUP:g}x: {met}).\n\n"
+            "Returns at the thesis's marks (per seed the mean return of the episodes ending in the window before "
+            "the mark, then mean ± std over seeds; the thesis's columns are its own runs):\n\n"
+            + (table if plain else "(no run reached a thesis mark)") + "\n\n" + verdict(plain))
+    print(body)
+    benchlib.write_json(args.json, {"machine": info, "command": benchlib.command_line(), "sweep": cmd,
+                                    "wall_s": wall_s, "speedup": speedup, "returns": plain})
+    if args.record:
+        smoke = len([s for s in args.seeds.split(",") if s]) < 3 or (args.steps is not None and args.steps < 3000)
+        benchlib.append_results("whole_experiment (cart-pole)", info, body, smoke=smoke, path=args.results_md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
