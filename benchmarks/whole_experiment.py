@@ -32,6 +32,7 @@ import benchlib
 from mbexplore.analysis.reference import ReferenceRuns, find_reference_dir
 from mbexplore.analysis.report import mark_table
 from mbexplore.analysis.runs import discover_runs, group_runs
+from mbexplore.config import load_config
 
 TASK = "cartpole"
 THESIS_HOURS = 50.0  # issue 6: the thesis's code, this experiment, the 2-core development CPU
@@ -125,8 +126,9 @@ def main(argv=None) -> int:
             shutil.rmtree(root.parent, ignore_errors=True)
     speedup = args.thesis_hours * 3600.0 / wall_s
     agents = {a for a in args.agents.split(",") if a}
+    steps = args.steps if args.steps is not None else load_config(TASK, "pets", preset=args.preset).train.num_steps
     whole = (agents >= {"pets", "explore-random", "explore-policy"} and len([x for x in args.seeds.split(",") if x]) >= 3
-             and (args.steps is None or args.steps >= 3000))
+             and steps >= 3000)
     met = ("met" if speedup >= TARGET_SPEEDUP else "not met") if whole else "n/a: not the whole experiment"
     body = (f"The cart-pole experiment as one sweep: `{' '.join(cmd[3:])}`\n\n"
             f"Wall time {wall_s:.0f} s ({wall_s / 3600:.2f} h); the thesis's code: about {args.thesis_hours:g} h, "
@@ -138,8 +140,7 @@ def main(argv=None) -> int:
     benchlib.write_json(args.json, {"machine": info, "command": benchlib.command_line(), "sweep": cmd,
                                     "wall_s": wall_s, "speedup": speedup, "returns": plain})
     if args.record:
-        smoke = len([s for s in args.seeds.split(",") if s]) < 3 or (args.steps is not None and args.steps < 3000)
-        benchlib.append_results("whole_experiment (cart-pole)", info, body, smoke=smoke, path=args.results_md)
+        benchlib.append_results("whole_experiment (cart-pole)", info, body, smoke=not whole, path=args.results_md)
     return 0
 
 

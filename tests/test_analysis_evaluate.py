@@ -207,7 +207,8 @@ def test_uncertainty_on_an_exploration_runs_d_unc(trained_run, explore_run, tmp_
 
 
 def test_d_unc_of_a_pets_run_is_one_clear_error(trained_run, tmp_path, capsys):
-    assert main(["uncertainty", str(trained_run), "--d-unc-of", str(trained_run), "--data-dir", str(tmp_path)]) == 2
+    data_dir = tmp_path / "data"
+    assert main(["uncertainty", str(trained_run), "--d-unc-of", str(trained_run), "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds no D_unc" in err[0], err
-    assert not list(tmp_path.iterdir())
+    assert not data_dir.exists()

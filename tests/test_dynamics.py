@@ -317,11 +317,13 @@ def test_expectation_disagreement():
 @pytest.mark.parametrize("propagation", ["random_model", "fixed_model", "expectation"])
 @pytest.mark.parametrize("with_disagreement", [False, True])
 @pytest.mark.parametrize("num_elites", [None, 3])
-def test_repeated_rows_are_computed_once_with_the_same_result(propagation, with_disagreement, num_elites):
-    """`repeats` (the planner's first step) runs the members once per group of identical rows;
+@pytest.mark.parametrize("particles", [4, 7])  # below and above the 5 members (the grouped path / once per group)
+@torch.inference_mode()  # as the planner runs it: the workspace path of the ensemble
+def test_repeated_rows_give_the_plain_steps_result(propagation, with_disagreement, num_elites, particles):
+    """`repeats` (the planner's first step) may run the members once per group of identical rows;
     every particle still gets its own member and noise, so the result is that of the plain step."""
     model = _model(propagation=propagation, num_elites=num_elites)
-    candidates, particles = 7, 4
+    candidates = 7
     obs = torch.randn(1, OBS, generator=_gen(0)).expand(candidates * particles, -1)
     action = (torch.rand(candidates, ACT, generator=_gen(1)) * 2 - 1).repeat_interleave(particles, dim=0)
     assignment = model.draw_assignment(candidates * particles, _gen(2)) if propagation == "fixed_model" else None

@@ -164,3 +164,25 @@ def test_init_is_truncated_normal_and_members_differ():
     assert 0.5 * std < lin.weight.std().item() < 1.2 * std
     assert torch.all(lin.bias == 0)
     assert not torch.equal(lin.weight[0], lin.weight[1])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_workspace_forward_equals_the_plain_one_across_shapes(dtype):
+    """The reused activation buffers change no number, also when the shape changes between calls
+    and when they were first made in inference mode and are reused under no_grad."""
+    from mbexplore.models.ensemble import ForwardWorkspace
+
+    ensemble = GaussianEnsemble(3, 2, ensemble_size=5, hidden_size=16, num_hidden_layers=3,
+                                generator=torch.Generator().manual_seed(0)).to(dtype)
+    workspace = ForwardWorkspace()
+    gen = torch.Generator().manual_seed(1)
+    subset = torch.tensor([0, 2, 4])
+    for rows, members, context in [(40, None, torch.inference_mode), (7, subset, torch.inference_mode),
+                                   (40, None, torch.no_grad), (90, subset, torch.no_grad)]:
+        batch = 5 if members is None else 3
+        x = torch.randn(batch, rows, 3, generator=gen).to(dtype)
+        with context():
+            plain = ensemble(x, members)
+            reused = ensemble(x, members, workspace=workspace)
+        for a, b in zip(plain, reused):
+            assert torch.equal(a, b)

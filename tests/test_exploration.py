@@ -271,3 +271,10 @@ def test_resume_state_is_saved_after_every_training(tmp_path):
     assert [step for step, _ in directory.model_checkpoints()] == [200]
     resumed = TrainingRun(config, directory)
     assert resumed.load_checkpoint() and resumed.env_step == 250
+    # ... and resuming from there reproduces the uninterrupted run.
+    resumed.run(progress=False)
+    reference = RunDirectory(tmp_path / "reference")
+    reference.path.mkdir()
+    TrainingRun(config, reference).run(progress=False)
+    assert _rows(directory.path / "results.csv") == _rows(reference.path / "results.csv")
+    assert _rows(directory.path / "uncertainty.csv") == _rows(reference.path / "uncertainty.csv")

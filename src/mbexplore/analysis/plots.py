@@ -238,7 +238,9 @@ def _add_reference_curve(ax, result: "PlotResult", agent: str, seeds, x_max: flo
     (runs still in progress stop between the thesis's episode ends).
     """
     if aggregate_options.get("interpolate", True):
-        seeds = [(x[: np.searchsorted(x, x_max) + 1], y[: np.searchsorted(x, x_max) + 1]) for x, y in seeds]
+        # A seed whose first point lies past x_max has nothing to show there.
+        seeds = [(x[: np.searchsorted(x, x_max) + 1], y[: np.searchsorted(x, x_max) + 1])
+                 for x, y in seeds if x.size and x[0] <= x_max]
         aggregate_options = {**aggregate_options, "upper": x_max}
     else:
         seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in seeds]

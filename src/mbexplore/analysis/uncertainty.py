@@ -106,9 +106,10 @@ D_UNC_FILE = "checkpoint_uncertainty_d_unc.csv"
 def d_unc_dataset(source: RunRecord, data_dir: Path) -> UncertaintyDataset:
     """The D_unc an exploration run held at its last saved state, kept as an ``.npz`` in ``data_dir``.
 
-    Scoring other runs' checkpoints on it compares their models on exactly
-    the data the exploration run measured its own eq. 3.4 uncertainty on
-    (issue 3: PETS's uncertainty next to the exploration agents').
+    Scoring other runs' checkpoints on it compares their models on the data
+    the exploration run computed its last eq. 3.4 uncertainty (and eps) from
+    (issue 3: PETS's uncertainty next to the exploration agents'). D_unc is
+    refreshed during a run, so earlier trainings may have used other data.
     """
     state_path = source.directory.state_path
     if not state_path.is_file():
@@ -121,6 +122,7 @@ def d_unc_dataset(source: RunRecord, data_dir: Path) -> UncertaintyDataset:
     path = data_dir / name
     obs, action = np.asarray(d_unc["obs"], dtype=np.float32), np.asarray(d_unc["action"], dtype=np.float32)
     if not path.is_file():
+        data_dir.mkdir(parents=True, exist_ok=True)
         buffer = io.BytesIO()
         np.savez(buffer, obs=obs, action=action, source=np.asarray(str(source.path)), env_step=np.asarray(state["env_step"]))
         atomic_write_bytes(path, buffer.getvalue())
@@ -174,7 +176,6 @@ def checkpoint_uncertainties(
         if set(dynamics_of) != {source_task}:
             others = sorted(set(dynamics_of) - {source_task})
             raise AnalysisError(f"--d-unc-of {d_unc_of.path} holds {source_task} data; the runs include {', '.join(others)}")
-        data_dir.mkdir(parents=True, exist_ok=True)
         dataset = d_unc_dataset(d_unc_of, data_dir)
         if report is not None:
             report(f"D_unc of {d_unc_of.label}: {len(dataset)} transitions -> {dataset.path}")

@@ -34,7 +34,8 @@ PROPAGATIONS = ("random_model", "fixed_model", "expectation")
 # output is still in the core's cache when the bias, the activation and the
 # next layer read it. Measured at the cart-pole preset (5 members x 7,000
 # rows x 200 units): fp32 in one piece 69.6 ms, in 1,536-row chunks 50.2 ms;
-# bf16 in one piece 26.0 ms, in 3,500-row chunks 18.8 ms (both ~6-7 MB).
+# bf16 in one piece 26.0 ms, in 3,500-row chunks 18.8 ms (both ~6-7 MB; the
+# budget gives 1,572 and 3,145 rows). CPUs only: a GPU runs one piece.
 PLANNING_CHUNK_BYTES = 6 * 2**20
 
 
@@ -154,7 +155,7 @@ class DynamicsModel(nn.Module):
         x = self.model_input(obs, action)
         if not planning:
             return self.ensemble(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
-        chunk = self.planning_chunk_rows()
+        chunk = self.planning_chunk_rows() if x.device.type == "cpu" else x.shape[0]
         if x.shape[0] <= chunk:
             return self._plan_forward(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
         parts = [
@@ -240,7 +241,9 @@ class DynamicsModel(nn.Module):
         if assignment is None:
             assignment = self.draw_assignment(n, generator)
         disagreement = None
-        if with_disagreement or repeats > 1:
+        # Without the disagreement, running all B members once per group pays
+        # only when a group is larger than B (B x N / repeats < N evaluations).
+        if with_disagreement or repeats > self.ensemble_size:
             # (B, N / repeats, O): every member on every distinct input.
             mean_all, logvar_all = self.predict_all_members(obs[::repeats], action[::repeats], planning=True)
             member = self.member_of_particle(assignment, n)

@@ -32,8 +32,9 @@ class ForwardWorkspace:
     fault per 4 KiB (measured at the cart-pole exploration preset, bf16: 1.9 GB
     of newly faulted pages per environment step; this workspace and
     ``runner/allocator.py`` together took a step from 2.17 to 1.64 s).
-    Layer ``i`` writes into buffer ``i % 2`` and reads the other, so a forward
-    allocates only its small output head.
+    Layer ``i`` writes into buffer ``i % 2`` and reads the other, so the hidden
+    activations are never allocated anew (the output head, ELU, which has no
+    in-place form, and the weight gathers of an elite subset still are).
     """
 
     def __init__(self) -> None:
@@ -43,8 +44,11 @@ class ForwardWorkspace:
         """Two flat buffers of at least ``numel`` elements (grown, never shrunk)."""
         current = self._buffers
         if current is None or current[0].numel() < numel or current[0].dtype != dtype or current[0].device != device:
-            self._buffers = (torch.empty(numel, dtype=dtype, device=device),
-                             torch.empty(numel, dtype=dtype, device=device))
+            # Normal tensors even when first asked for inside the planner's
+            # inference mode, so a later forward under plain no_grad may write them.
+            with torch.inference_mode(False):
+                self._buffers = (torch.empty(numel, dtype=dtype, device=device),
+                                 torch.empty(numel, dtype=dtype, device=device))
         return self._buffers
 
 
