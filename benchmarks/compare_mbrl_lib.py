@@ -35,8 +35,8 @@ import torch
 import benchlib
 import planning_speed as ps
 from mbexplore.config import ConfigError, ExperimentConfig
-from mbexplore.tasks import get_task
 from mbexplore.runner.allocator import keep_freed_memory
+from mbexplore.tasks import get_task
 
 PLAN_STEP = benchlib.BENCH_DIR / "mbrl_lib" / "plan_step.py"
 

@@ -50,6 +50,7 @@ import torch
 import benchlib
 from mbexplore.config import ConfigError, ExperimentConfig, load_config, task_presets
 from mbexplore.exploration import ExplorationObjective
+from mbexplore.runner.allocator import keep_freed_memory
 from mbexplore.runner.build import (
     PLANNING_DTYPES,
     build_model,
@@ -59,7 +60,6 @@ from mbexplore.runner.build import (
     seeded_generator,
 )
 from mbexplore.tasks import TASKS, Task, get_task
-from mbexplore.runner.allocator import keep_freed_memory
 
 AGENTS = {"pets": "pets", "explore": "explore-random"}
 """Benchmark agent name -> config agent. Both explore-* agents plan with the same

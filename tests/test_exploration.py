@@ -29,7 +29,7 @@ class LinearEnsemble(nn.Module):
         self.in_size, self.ensemble_size, self.out_size = weights.shape[1], weights.shape[0], weights.shape[2]
         self.logvar = logvar
 
-    def forward(self, x, members=None):
+    def forward(self, x, members=None, workspace=None):
         w = self.weights if members is None else self.weights[members]
         mean = torch.bmm(x, w)
         return mean, torch.full_like(mean, self.logvar)
@@ -136,7 +136,7 @@ class RegionEnsemble(nn.Module):
         self.in_size, self.out_size, self.ensemble_size, self.side = 2, 1, 5, side
         self.offsets = torch.linspace(-1, 1, 5).view(5, 1, 1)
 
-    def forward(self, x, members=None):
+    def forward(self, x, members=None, workspace=None):
         offsets = self.offsets if members is None else self.offsets[members]
         s, a = x[..., :1], x[..., 1:]
         in_region = (s * self.side > 0.3).to(x.dtype)

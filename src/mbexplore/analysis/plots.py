@@ -239,8 +239,8 @@ def _add_reference_curve(ax, result: "PlotResult", agent: str, seeds, x_max: flo
     """
     if aggregate_options.get("interpolate", True):
         # A seed whose first point lies past x_max has nothing to show there.
-        seeds = [(x[: np.searchsorted(x, x_max) + 1], y[: np.searchsorted(x, x_max) + 1])
-                 for x, y in seeds if x.size and x[0] <= x_max]
+        ends = [(x, y, np.searchsorted(x, x_max) + 1) for x, y in seeds if x.size and x[0] <= x_max]
+        seeds = [(x[:end], y[:end]) for x, y, end in ends]
         aggregate_options = {**aggregate_options, "upper": x_max}
     else:
         seeds = [(x[x <= x_max], y[x <= x_max]) for x, y in seeds]

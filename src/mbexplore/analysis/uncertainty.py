@@ -77,6 +77,14 @@ def dataset_file_name(task: str) -> str:
     return task.replace("/", "_").replace(":", "-") + ".npz"
 
 
+def _write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """An ``.npz`` written atomically, its folder made if needed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
 def load_or_collect_dataset(
     task: Task, task_name: str, data_dir: Path, trajectories: int, seed: int
 ) -> tuple[UncertaintyDataset, bool]:
@@ -94,9 +102,7 @@ def load_or_collect_dataset(
                 )
             return UncertaintyDataset(path, data["obs"], data["action"], data["next_obs"]), False
     arrays = collect_random_dataset(task, trajectories, seed)
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays, task=np.asarray(task_name), seed=np.asarray(seed), trajectories=np.asarray(trajectories))
-    atomic_write_bytes(path, buffer.getvalue())
+    _write_npz(path, **arrays, task=np.asarray(task_name), seed=np.asarray(seed), trajectories=np.asarray(trajectories))
     return UncertaintyDataset(path, arrays["obs"], arrays["action"], arrays["next_obs"]), True
 
 
@@ -122,10 +128,7 @@ def d_unc_dataset(source: RunRecord, data_dir: Path) -> UncertaintyDataset:
     path = data_dir / name
     obs, action = np.asarray(d_unc["obs"], dtype=np.float32), np.asarray(d_unc["action"], dtype=np.float32)
     if not path.is_file():
-        data_dir.mkdir(parents=True, exist_ok=True)
-        buffer = io.BytesIO()
-        np.savez(buffer, obs=obs, action=action, source=np.asarray(str(source.path)), env_step=np.asarray(state["env_step"]))
-        atomic_write_bytes(path, buffer.getvalue())
+        _write_npz(path, obs=obs, action=action, source=np.asarray(str(source.path)), env_step=np.asarray(state["env_step"]))
     return UncertaintyDataset(path, obs, action, np.empty((0, obs.shape[1]), dtype=np.float32))
 
 

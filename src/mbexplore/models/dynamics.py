@@ -80,6 +80,8 @@ class DynamicsModel(nn.Module):
         self.planning_dtype = torch.float32
         self._planning_copy: list[GaussianEnsemble] = []
         self._planning_workspace = ForwardWorkspace()
+        widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
+        self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
         # Per-dim std of the training targets (set by the trainer). With
         # `normalize_disagreement` the eq. 3.1 variance is taken over targets
         # divided by it, so no single large-scale dim dominates; the thesis
@@ -106,11 +108,9 @@ class DynamicsModel(nn.Module):
 
     def _plan_forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The ensemble forward used in planning, in ``planning_dtype``; outputs in fp32."""
-        # Other ensemble modules (tests' hand-set ones) take no workspace.
-        reuse = {"workspace": self._planning_workspace} if isinstance(self.ensemble, GaussianEnsemble) else {}
         if not self._planning_copy:
-            return self.ensemble(x, members, **reuse)
-        mean, logvar = self._planning_copy[0](x.to(self.planning_dtype), members, **reuse)
+            return self.ensemble(x, members, workspace=self._planning_workspace)
+        mean, logvar = self._planning_copy[0](x.to(self.planning_dtype), members, workspace=self._planning_workspace)
         return mean.float(), logvar.float()
 
     @property
@@ -155,21 +155,18 @@ class DynamicsModel(nn.Module):
         x = self.model_input(obs, action)
         if not planning:
             return self.ensemble(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
-        chunk = self.planning_chunk_rows() if x.device.type == "cpu" else x.shape[0]
-        if x.shape[0] <= chunk:
-            return self._plan_forward(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
+        chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
         parts = [
             self._plan_forward(x[i : i + chunk].unsqueeze(0).expand(self.ensemble_size, -1, -1))
-            for i in range(0, x.shape[0], chunk)
+            for i in range(0, max(1, x.shape[0]), chunk)
         ]
+        if len(parts) == 1:
+            return parts[0]
         return torch.cat([m for m, _ in parts], dim=1), torch.cat([v for _, v in parts], dim=1)
 
     def planning_chunk_rows(self) -> int:
         """Rows per all-member planning forward: :data:`PLANNING_CHUNK_BYTES` of hidden activations."""
-        widths = [m.weight.shape[-1] for m in self.ensemble.modules() if isinstance(m, EnsembleLinear)]
-        width = max(widths, default=2 * self.obs_dim)
-        itemsize = torch.empty((), dtype=self.planning_dtype).element_size()
-        return max(256, PLANNING_CHUNK_BYTES // (self.ensemble_size * width * itemsize))
+        return max(256, PLANNING_CHUNK_BYTES // (self.ensemble_size * self._widest_layer * self.planning_dtype.itemsize))
 
     def draw_assignment(self, num_particles: int, generator: torch.Generator) -> torch.Tensor:
         """A balanced random dealing of ``num_particles`` particles to the elites (padded perm).

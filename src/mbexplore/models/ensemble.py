@@ -162,9 +162,9 @@ class GaussianEnsemble(nn.Module):
                 width = weight.shape[-1]
                 out = buffers[i % 2][: batch * rows * width].view(batch, rows, width)
             if fuse_bias:
-                h = torch.baddbmm(bias, h, weight, out=out) if out is not None else torch.baddbmm(bias, h, weight)
+                h = torch.baddbmm(bias, h, weight, out=out)
             else:
-                h = torch.bmm(h, weight, out=out) if out is not None else torch.bmm(h, weight)
+                h = torch.bmm(h, weight, out=out)
                 h += bias
             h = self.activation(h) if isinstance(self.activation, nn.ELU) else _INPLACE[type(self.activation)](h)
         weight, bias = (self.head.weight, self.head.bias) if members is None else (self.head.weight[members], self.head.bias[members])
