@@ -66,6 +66,38 @@ def test_interrupted_sweep_finishes_without_redoing_the_finished_run(tmp_path):
     assert "1 finished, 1 skipped" in result.stdout
 
 
+def _rows_without_wall_time(run):
+    lines = (run / "results.csv").read_text().splitlines()
+    column = lines[0].split(",").index("wall_time")
+    return [[cell for i, cell in enumerate(line.split(",")) if i != column] for line in lines]
+
+
+@pytest.mark.slow
+def test_until_brings_a_sweep_forward_in_stages_with_the_uninterrupted_results(tmp_path):
+    reference = tmp_path / "reference"
+    config = load_config("cartpole", "pets", preset="tiny", overrides=["seed=0", "train.num_steps=210", *FAST])
+    start_run(config, reference).run(progress=False)
+    out = tmp_path / "sweep"
+    run = out / "cartpole" / "pets" / "seed_0"
+    grid = ["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(out),
+            "--workers", "1", "--refresh", "0.2", *TINY]
+
+    staged = run_cli(*grid, "--until", "205")
+    assert staged.returncode == 0, staged.stderr
+    assert "every run stops at step 205 (--until)" in staged.stdout and "1 paused" in staged.stdout
+    assert status(run)["status"] == "running" and status(run)["env_step"] == 205
+    kept = (run / "results.csv").read_bytes()
+
+    again = run_cli(*grid, "--until", "205")  # nothing left to do at this stage
+    assert again.returncode == 0 and "1 skipped" in again.stdout
+    assert (run / "results.csv").read_bytes() == kept
+
+    final = run_cli(*grid)
+    assert final.returncode == 0 and "1 finished" in final.stdout
+    assert status(run)["status"] == "finished" and status(run)["env_step"] == 210
+    assert _rows_without_wall_time(run) == _rows_without_wall_time(reference)
+
+
 @pytest.mark.slow
 def test_ray_sweep_on_a_loopback_cluster(tmp_path, monkeypatch):
     # Set before Ray is imported (it reads them then), and for the processes it starts.
@@ -106,6 +138,7 @@ def test_ray_sweep_on_a_loopback_cluster(tmp_path, monkeypatch):
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--preset", "huge"], "unknown preset 'huge'"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--address", "auto"], "--address applies to --backend ray"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--workers", "0"], "--workers must be >= 1"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--until", "0"], "--until must be >= 1 (got 0)"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--workers", "2"],
          "--workers applies to --backend local"),
     ],
@@ -148,6 +181,20 @@ def test_progress_table_reads_status_and_results(tmp_path):
     assert "cartpole/pets/seed_0" in lines[1] and "running" in lines[1] and "250/400 ( 62%)" in lines[1]
     assert lines[1].rstrip().endswith("42.5")  # the half-written last row is not read
     assert "queued" in lines[2] and "0/400" in lines[2]
+
+
+def test_progress_table_skips_runs_already_at_the_until_step(tmp_path):
+    jobs = plan_sweep(["cartpole"], ["pets"], [0, 1], tmp_path, preset="tiny", steps=400, until=250)
+    assert [job.until for job in jobs] == [250, 250]
+    for job, step in zip(jobs, (250, 240)):
+        run = RunDirectory(job.run_dir)
+        run.path.mkdir(parents=True)
+        run.write_status("running", env_step=step, episodes=3)
+    table = ProgressTable(jobs, stream=io.StringIO(), started_at=0.0)
+    assert [row.state for row in table.rows.values()] == ["skipped", "queued"]
+    table.finish(jobs[1], {"outcome": "resumed", "finished": False, "env_step": 250})
+    assert [row.state for row in table.rows.values()] == ["skipped", "paused"]
+    assert "1 paused, 1 skipped" in table.lines()[-1]
 
 
 class Terminal(io.StringIO):

@@ -70,3 +70,31 @@ def test_same_seed_same_results_bit_for_bit(cli, tmp_path):
     other = tmp_path / "c"
     assert cli(*ARGS[:5], "--steps", "300", "--seed", "6", "--out", str(other)).returncode == 0
     assert _rows(other) != _rows(a)
+
+
+@pytest.mark.slow
+def test_until_pauses_between_checkpoints_and_resume_redoes_nothing(cli, tmp_path):
+    """`--until` stops at any step (here mid-episode, between two trainings) with the resume state written there."""
+    short = [*ARGS[:5], "--steps", "330", "--seed", "3", "device=cpu"]
+    reference = tmp_path / "reference"
+    assert cli(*short, "--out", str(reference)).returncode == 0
+
+    paused = tmp_path / "paused"
+    first = cli(*[a for a in short if a != "--quiet"], "--until", "257", "--out", str(paused))
+    assert first.returncode == 0, first.stderr
+    assert "paused" in first.stdout and "at env step 257 of 330" in first.stdout
+    assert json.loads((paused / "status.json").read_text()) == {"status": "running", "env_step": 257,
+                                                                "episodes": len(_rows(paused))}
+    resumed = cli("train", "--resume", str(paused))
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming" in resumed.stdout and "at env step 257" in resumed.stdout
+    assert _rows(paused) == _rows(reference)
+    assert _model_rows(paused) == _model_rows(reference)
+    assert json.loads((paused / "status.json").read_text())["status"] == "finished"
+
+
+def test_until_below_one_is_refused(cli, tmp_path):
+    result = cli("train", "cartpole", "--until", "0", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert result.stderr.strip() == "mbexplore: error: --until must be >= 1 (got 0)"
+    assert not (tmp_path / "run").exists()

@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--preset", default="thesis", help="task preset (default thesis; see `mbexplore tasks`)")
     train.add_argument("--config", dest="config_file", metavar="FILE", help="a YAML file of settings, applied before key=value overrides")
     train.add_argument("--steps", type=int, help="environment steps, same as train.num_steps=N")
+    train.add_argument("--until", type=int, metavar="STEP",
+                       help="stop at this env step, resumable with --resume (default: train.num_steps)")
     train.add_argument("--out", metavar="DIR", help="run directory (default runs/<task>/<agent>/seed_<n>)")
     train.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="where models run (default auto)")
     train.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
@@ -99,6 +101,8 @@ def cmd_train(args) -> int:
     from mbexplore.runner.run_dir import RunDirectory
 
     task, overrides = _split_items(args.items)
+    if args.until is not None and args.until < 1:
+        return _fail(f"--until must be >= 1 (got {args.until})")
     if args.threads is not None:
         if args.threads < 1:
             return _fail(f"--threads must be >= 1 (got {args.threads})")
@@ -131,10 +135,15 @@ def cmd_train(args) -> int:
     except (ConfigError, RunDirectoryError, RuntimeError) as err:
         return _fail(str(err))
     try:
-        summary = run.run(progress=not args.quiet)
+        summary = run.run(progress=not args.quiet, until=args.until)
     except KeyboardInterrupt:
         print(f"\ninterrupted; continue with: mbexplore train --resume {run.run_dir.path}", file=sys.stderr)
         return 130
+    if not run.run_dir.is_finished():
+        if not args.quiet:
+            print(f"paused {summary.run_dir} at env step {summary.env_steps} of {run.config.train.num_steps} (--until); "
+                  f"continue with: mbexplore train --resume {run.run_dir.path}")
+        return 0
     if not args.quiet:
         first = f" (first at step {summary.first_best_step})" if summary.first_best_step is not None else ""
         print(

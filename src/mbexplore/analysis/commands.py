@@ -145,14 +145,16 @@ def cmd_sweep(args) -> int:
             raise AnalysisError("--max-retries must be >= 0 and --refresh > 0")
         warn = lambda line: print(f"mbexplore: warning: {line}", file=sys.stderr)  # noqa: E731
         jobs = sweep.plan_sweep(tasks, agents, seeds, args.out, preset=args.preset, steps=args.steps,
-                                overrides=overrides, threads=threads, warn=warn)
+                                overrides=overrides, threads=threads, until=args.until, warn=warn)
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
 
     table = sweep.ProgressTable(jobs)
     where = (f"local, {workers} at a time, {threads} torch thread{'s' if threads != 1 else ''} each"
              if args.backend == "local" else f"ray ({args.address or 'private instance on 127.0.0.1'})")
-    print(f"sweep: {len(jobs)} run{'s' if len(jobs) != 1 else ''} under {Path(args.out).resolve()} ({where})", flush=True)
+    stage = f"; every run stops at step {args.until} (--until)" if args.until is not None else ""
+    print(f"sweep: {len(jobs)} run{'s' if len(jobs) != 1 else ''} under {Path(args.out).resolve()} ({where}){stage}",
+          flush=True)
     try:
         if args.backend == "local":
             sweep.run_local(jobs, workers, table, refresh=args.refresh)
@@ -283,6 +285,8 @@ def register(subparsers) -> None:
     sweep.add_argument("--seeds", nargs="+", required=True, metavar="SEED")
     sweep.add_argument("--out", required=True, metavar="RUN_ROOT")
     sweep.add_argument("--steps", type=int, help="environment steps per run (train.num_steps)")
+    sweep.add_argument("--until", type=int, metavar="STEP",
+                       help="stop every run at this env step, resumable (bring a grid forward in stages)")
     sweep.add_argument("--preset", default="thesis", help="task preset (default thesis)")
     sweep.add_argument("--backend", choices=["local", "ray"], default="local")
     sweep.add_argument("--workers", type=int, help="local: runs at a time (default: half the cores)")

@@ -23,6 +23,7 @@ read from each run's ``status.json`` and ``results.csv``.
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import multiprocessing
 import os
 import sys
@@ -49,6 +50,7 @@ class SweepJob:
     run_dir: str
     config: dict  # the validated ExperimentConfig, as JSON-ready data
     threads: int = 1
+    until: int | None = None  # stop (resumably) at this env step; None: run to train.num_steps
 
     @property
     def label(self) -> str:
@@ -57,6 +59,14 @@ class SweepJob:
     @property
     def num_steps(self) -> int:
         return int(self.config["train"]["num_steps"])
+
+
+def reached_stop(directory: RunDirectory, job: SweepJob) -> bool:
+    """Finished, or paused at (or past) the sweep's ``--until`` step: nothing for this sweep to do."""
+    status = directory.status()
+    if status.get("status") == "finished":
+        return True
+    return job.until is not None and int(status.get("env_step") or 0) >= job.until
 
 
 def available_cores() -> int:
@@ -84,7 +94,7 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
     keep_freed_memory()
     torch.set_num_threads(max(1, int(job.threads)))
     directory = RunDirectory(job.run_dir)
-    if directory.is_finished():
+    if reached_stop(directory, job):
         status = directory.status()
         return {"outcome": "skipped", "env_step": status.get("env_step"), "episodes": status.get("episodes")}
     if directory.config_path.is_file():
@@ -93,9 +103,10 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
     else:
         run = start_run(validate(job.config), directory.path)
         outcome, resumed_at = "started", 0
-    summary = run.run(progress=False)
+    summary = run.run(progress=False, until=job.until)
     return {
         "outcome": outcome,
+        "finished": directory.is_finished(),  # False: paused at the sweep's --until step
         "resumed_at": resumed_at,
         "env_step": summary.env_steps,
         "episodes": summary.episodes,
@@ -149,9 +160,13 @@ def plan_sweep(
     steps: int | None = None,
     overrides: Sequence[str] = (),
     threads: int = 1,
+    until: int | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> list[SweepJob]:
     """Validate the whole grid (every config, every existing run directory) and list its jobs.
+
+    ``until``: every run stops (resumably) at that env step, so a grid can be
+    brought forward in stages: all seeds to 1,000 steps, then all to the end.
 
     Raises :class:`AnalysisError` before anything is started or written.
     """
@@ -159,6 +174,8 @@ def plan_sweep(
 
     if not tasks or not agents or not seeds:
         raise AnalysisError("a sweep needs at least one each of --tasks, --agents and --seeds")
+    if until is not None and until < 1:
+        raise AnalysisError(f"--until must be >= 1 (got {until})")
     for task in tasks:
         if task not in TASKS:
             raise AnalysisError(f"unknown task '{task}' (allowed: {', '.join(TASKS)})")
@@ -178,7 +195,7 @@ def plan_sweep(
                     raise AnalysisError(str(err)) from None
                 run_dir = root / task / agent / f"seed_{seed}"
                 _check_existing(run_dir, config, warn)
-                jobs.append(SweepJob(task, agent, seed, str(run_dir), config.model_dump(mode="json"), threads))
+                jobs.append(SweepJob(task, agent, seed, str(run_dir), config.model_dump(mode="json"), threads, until))
     return jobs
 
 
@@ -226,7 +243,7 @@ def _last_result(path: Path) -> tuple[int | None, float | None]:
 @dataclass
 class RunProgress:
     job: SweepJob
-    state: str = "queued"  # queued, running, finished, skipped, failed
+    state: str = "queued"  # queued, running, finished, paused (at --until), skipped, failed
     env_step: int = 0
     last_return: float | None = None
     error: str | None = None
@@ -249,14 +266,15 @@ class ProgressTable:
     def __post_init__(self) -> None:
         self.rows = {job.run_dir: RunProgress(job) for job in self.jobs}
         for row in self.rows.values():
-            if RunDirectory(row.job.run_dir).is_finished():
+            directory = RunDirectory(row.job.run_dir)
+            if reached_stop(directory, row.job):
                 row.state = "skipped"
-                row.env_step = int(RunDirectory(row.job.run_dir).status().get("env_step") or 0)
+                row.env_step = int(directory.status().get("env_step") or 0)
 
     def poll(self) -> None:
         """Read every unfinished run's progress from its files."""
         for row in self.rows.values():
-            if row.state in ("finished", "skipped", "failed"):
+            if row.state in ("finished", "paused", "skipped", "failed"):
                 continue
             directory = RunDirectory(row.job.run_dir)
             status = directory.status()
@@ -278,7 +296,10 @@ class ProgressTable:
         if error is not None:
             row.state, row.error = "failed", _one_line(error)
             return
-        row.state = "skipped" if outcome.get("outcome") == "skipped" else "finished"
+        if outcome.get("outcome") == "skipped":
+            row.state = "skipped"
+        else:
+            row.state = "finished" if outcome.get("finished", True) else "paused"
         row.env_step = int(outcome.get("env_step") or row.env_step)
         if outcome.get("last_return") is not None:
             row.last_return = outcome["last_return"]
@@ -292,7 +313,7 @@ class ProgressTable:
             steps = f"{row.env_step}/{total} ({percent:3.0f}%)"
             ret = "-" if row.last_return is None else f"{row.last_return:.1f}"
             out.append(f"{row.job.label:<{width}}  {row.state:<8}  {steps:>19}  {ret:>11}")
-        counts = {s: sum(r.state == s for r in self.rows.values()) for s in ("finished", "skipped", "failed", "running", "queued")}
+        counts = {s: sum(r.state == s for r in self.rows.values()) for s in ("finished", "paused", "skipped", "failed", "running", "queued")}
         out.append(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f"; {time.time() - self.started_at:.0f} s")
         return out
 
@@ -411,7 +432,7 @@ def run_ray(
         for job in jobs:
             if table.rows[job.run_dir].state == "skipped":
                 continue
-            threaded = SweepJob(job.task, job.agent, job.seed, job.run_dir, job.config, max(1, int(cpus_per_run)))
+            threaded = dataclasses.replace(job, threads=max(1, int(cpus_per_run)))
             refs[remote.remote(threaded)] = job
         waiting = list(refs)
         while waiting:

@@ -126,6 +126,7 @@ class TrainingRun:
         self.episode_length = 0
         self.env_seeded = False
         self.elapsed_before = 0.0
+        self.state_saved_at_step: int | None = None  # env step of the last resume state written or loaded
         self.returns: list[float] = []
         self.best_return = -float("inf")
         self.first_best_step: int | None = None
@@ -144,8 +145,9 @@ class TrainingRun:
     def run(self, progress: bool = True, until: int | None = None) -> RunSummary:
         """Train until ``train.num_steps`` environment steps; returns the summary.
 
-        ``until`` stops earlier, after that many steps (the run stays resumable,
-        and is finished only when it reaches ``train.num_steps``).
+        ``until`` stops earlier, after that many steps: the resume state is
+        written at that step (so nothing is redone), and the run is finished
+        only when it reaches ``train.num_steps``.
         """
         cfg = self.config.train
         stop = cfg.num_steps if until is None else min(until, cfg.num_steps)
@@ -155,6 +157,8 @@ class TrainingRun:
         try:
             while self.env_step < stop:
                 self._one_step(bar)
+            if 0 < self.env_step < cfg.num_steps and self.state_saved_at_step != self.env_step:
+                self.save_checkpoint(model_snapshot=False)
         finally:
             bar.close()
             if self._tb is not None:
@@ -373,6 +377,7 @@ class TrainingRun:
             "first_best_step": self.first_best_step,
         }
         atomic_torch_save(self.run_dir.state_path, state)
+        self.state_saved_at_step = self.env_step
         self.tensorboard.flush()
         self.run_dir.write_status("running", env_step=self.env_step, episodes=self.episode)
 
@@ -429,6 +434,7 @@ class TrainingRun:
         self._load_exploration_state(state["exploration"])
         self.elapsed_before = state["elapsed"]
         self._start = time.perf_counter()
+        self.state_saved_at_step = self.env_step
         # Rows logged after this checkpoint will be produced again.
         self.results.truncate(self.episode)
         self.model_log.truncate(self.model_trainings)
