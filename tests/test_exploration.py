@@ -190,10 +190,25 @@ def test_objective_weights_reward_and_mapped_disagreement():
     objective = ExplorationObjective("log1p", "identity", epsilon=0.25)
     reward, var = torch.tensor([1.0, 2.0]), torch.tensor([0.0, math.e - 1])
     torch.testing.assert_close(objective(reward, var), 0.75 * reward + 0.25 * torch.tensor([0.0, 1.0]))
-    objective.enabled = False  # pi_u of explore-policy: the reward alone
-    torch.testing.assert_close(objective(reward, var), reward)
+    objective.epsilon = 0.0  # PETS's value: no disagreement needed
+    assert not objective.needs_disagreement
+    torch.testing.assert_close(objective(reward, None), reward)
     with pytest.raises(ValueError, match="unknown map 'cube'"):
         ExplorationObjective("cube")
+
+
+@pytest.mark.parametrize("name", ["log1p", "sqrt", "tanh", "identity"])
+def test_reward_maps_are_defined_and_increasing_for_negative_rewards(name):
+    """Half-cheetah and reacher rewards are negative: every map stays finite and monotone there,
+    and equals the plain function for r >= 0 (the thesis's cart-pole rewards)."""
+    objective = ExplorationObjective("identity", name, epsilon=0.0)
+    assert torch.isfinite(objective(torch.tensor([-1e4, -50.0, -1.0, -0.5]), None)).all()
+    reward = torch.linspace(-5.0, 5.0, 1001)
+    mapped = objective(reward, None)
+    assert (mapped[1:] > mapped[:-1]).all()
+    plain = {"log1p": torch.log1p, "sqrt": torch.sqrt, "tanh": torch.tanh, "identity": lambda x: x}[name]
+    positive = reward >= 0
+    torch.testing.assert_close(mapped[positive], plain(reward[positive]))
 
 
 SMALL = ["train.num_steps=330", "train.freq_model_checkpoint=110", "planner.population_size=30",
@@ -278,3 +293,117 @@ def test_resume_state_is_saved_after_every_training(tmp_path):
     TrainingRun(config, reference).run(progress=False)
     assert _rows(directory.path / "results.csv") == _rows(reference.path / "results.csv")
     assert _rows(directory.path / "uncertainty.csv") == _rows(reference.path / "uncertainty.csv")
+
+
+def _count_member_evaluations(model, monkeypatch) -> list[int]:
+    """Patch the planning forward to record member x row evaluations per call."""
+    counts: list[int] = []
+    forward = model._plan_forward
+
+    def counting(x, members=None):
+        counts.append(x.shape[0] * x.shape[1])
+        return forward(x, members)
+
+    monkeypatch.setattr(model, "_plan_forward", counting)
+    return counts
+
+
+@pytest.mark.parametrize("propagation", ["random_model", "fixed_model"])
+def test_an_exploration_model_step_costs_b_evaluations_per_particle(monkeypatch, propagation):
+    """The disagreement and the particle's own next state come from one all-member forward: B x N, not (B + 1) x N."""
+    model = _model(seed=2)
+    model.propagation = propagation
+    counts = _count_member_evaluations(model, monkeypatch)
+    n = 40
+    gen = torch.Generator().manual_seed(1)
+    obs, action = torch.randn(n, 2, generator=gen), torch.rand(n, 1, generator=gen) * 2 - 1
+    assignment = model.draw_assignment(n, gen) if propagation == "fixed_model" else None
+    model.step(obs, action, gen, assignment=assignment, with_disagreement=True)
+    assert sum(counts) == model.ensemble_size * n
+    counts.clear()
+    model.step(obs, action, gen, assignment=assignment)  # PETS: each particle through its own member only
+    assert sum(counts) == n
+    counts.clear()
+    # The planner's first step: 8 candidates x 5 particles share a state and an action each.
+    first_obs, first_action = obs[::5].repeat_interleave(5, 0), action[::5].repeat_interleave(5, 0)
+    model.step(first_obs, first_action, gen, assignment=assignment, with_disagreement=True, repeats=5)
+    assert sum(counts) == model.ensemble_size * n // 5
+
+
+@pytest.mark.slow
+def test_explore_policy_with_eps_held_at_zero_runs_exactly_as_pets(tmp_path):
+    """pi_u plans from its own generator: collecting D_unc with MPC leaves the training planner's
+    random numbers alone, so with eps = 0 the whole run acts as the PETS run of its seed."""
+    small = [o for o in SMALL if not o.startswith("train.num_steps")] + ["train.num_steps=280", "seed=4"]
+    returns = {}
+    for agent in ("pets", "explore-policy"):
+        directory = RunDirectory(tmp_path / agent)
+        directory.path.mkdir()
+        run = TrainingRun(load_config("cartpole", agent, preset="tiny", overrides=small), directory)
+        if run.explores:
+            run.objective.epsilon = 0.0
+            run.epsilon_schedule.update = lambda sigma: 0.0  # hold eps at 0 through every training
+        run.run(progress=False)
+        returns[agent] = [(r["env_step"], r["episode_reward"]) for r in _rows(directory.path / "results.csv")]
+        if run.explores:
+            assert run.uncertainty_env_steps > 0  # D_unc was collected by MPC episodes
+            assert float(_rows(directory.path / "results.csv")[-1]["epsilon"]) == 0.0
+    assert len(returns["pets"]) >= 3
+    assert returns["explore-policy"] == returns["pets"]
+
+
+@pytest.mark.slow
+def test_uncertainty_log_columns_are_eq_3_4_on_the_named_data(tmp_path):
+    """uncertainty.csv after the last training: model uncertainty on D_unc, the whole buffer
+    and the last trial, recomputed here from the run's own model and data."""
+    directory = RunDirectory(tmp_path / "run")
+    directory.path.mkdir()
+    config = load_config("cartpole", "explore-random", preset="tiny", overrides=SMALL)
+    run = TrainingRun(config, directory)
+    run.run(progress=False, until=300)  # tiny trains every 50 steps: the last training is at 300
+    last = _rows(directory.path / "uncertainty.csv")[-1]
+    assert int(last["env_step"]) == 300
+    data = run.buffer.arrays()
+    assert len(data["obs"]) == 300
+
+    def eq_3_4(obs, action):
+        with torch.no_grad():
+            return np.mean([float(run.model.disagreement(torch.as_tensor(o[None]), torch.as_tensor(a[None]))[0])
+                            for o, a in zip(obs, action)])
+
+    trial = config.train.trial_length
+    assert float(last["uncertainty_full"]) == pytest.approx(eq_3_4(data["obs"], data["action"]), rel=1e-4)
+    assert float(last["uncertainty_trial"]) == pytest.approx(eq_3_4(data["obs"][-trial:], data["action"][-trial:]),
+                                                             rel=1e-4)
+    assert float(last["model_uncertainty"]) == pytest.approx(eq_3_4(run.d_unc["obs"], run.d_unc["action"]), rel=1e-4)
+    sigmas = [float(r["model_uncertainty"]) for r in _rows(directory.path / "uncertainty.csv")]
+    assert float(last["sigma_max"]) == pytest.approx(max(sigmas), rel=1e-12)
+    assert float(last["epsilon"]) == pytest.approx(min(1.0, sigmas[-1] / max(sigmas)), rel=1e-9)
+
+
+@pytest.mark.slow
+def test_a_run_saved_before_pi_u_had_its_own_generator_resumes_exactly(tmp_path):
+    """Checkpoints of explore-policy runs started when pi_u shared the planner's generator
+    carry no generator of its own; such a run keeps sharing it and resumes exactly."""
+    config = load_config("cartpole", "explore-policy", preset="tiny", overrides=SMALL)
+
+    def old_style_run(path):
+        directory = RunDirectory(path)
+        directory.path.mkdir()
+        run = TrainingRun(config, directory)
+        run.unc_agent.sampler.generator = run.plan_generator  # what such a run did
+        return run, directory
+
+    reference, reference_dir = old_style_run(tmp_path / "reference")
+    reference.run(progress=False)
+    cut, cut_dir = old_style_run(tmp_path / "cut")
+    cut.run(progress=False, until=260)
+    state = torch.load(cut_dir.state_path, weights_only=False)
+    del state["exploration"]["unc_plan_generator"]
+    torch.save(state, cut_dir.state_path)
+    resumed = TrainingRun(config, cut_dir)
+    assert resumed.load_checkpoint() and resumed.env_step == 260
+    assert resumed.unc_agent.sampler.generator is resumed.plan_generator
+    resumed.run(progress=False)
+    assert _rows(cut_dir.path / "results.csv") == _rows(reference_dir.path / "results.csv")
+    assert _rows(cut_dir.path / "uncertainty.csv") == _rows(reference_dir.path / "uncertainty.csv")

@@ -14,11 +14,22 @@ from collections.abc import Callable
 
 import torch
 
+def _odd(transform: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``sign(x) * f(|x|)``: ``f`` itself for x >= 0, mirrored (odd) below 0.
+
+    The disagreement is never negative, but task rewards can be (half-cheetah's
+    control cost, the reacher's distance): ``log1p`` and ``sqrt`` as reward maps
+    would give NaN there, which CEM would silently rank last. Mirrored they stay
+    monotone, so a better reward still scores higher.
+    """
+    return lambda x: torch.sign(x) * transform(x.abs())
+
+
 MAPS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "identity": lambda x: x,
-    "log1p": torch.log1p,  # the thesis's default phi (4.1): tames compounding disagreement
-    "sqrt": torch.sqrt,
-    "tanh": torch.tanh,
+    "log1p": _odd(torch.log1p),  # the thesis's default phi (4.1): tames compounding disagreement
+    "sqrt": _odd(torch.sqrt),
+    "tanh": torch.tanh,  # odd already
 }
 
 
@@ -30,10 +41,9 @@ class ExplorationObjective:
         reward_map: name of the map applied to the reward.
         epsilon: the weight in [0, 1]; updated after every model training (eq. 3.2).
 
-    ``enabled = False`` switches exploration off (the policy pi_u of the
-    ``explore-policy`` agent plans on the reward alone); so does ``epsilon = 0``,
-    in which case no disagreement is computed at all and the planner scores
-    exactly what PETS scores.
+    With ``epsilon = 0`` no disagreement is computed at all and, with the
+    identity reward map, the planner scores exactly what PETS scores. (The
+    ``explore-policy`` agent's pi_u plans with no objective: the reward alone.)
     """
 
     def __init__(self, uncertainty_map: str = "log1p", reward_map: str = "identity", epsilon: float = 1.0):
@@ -42,16 +52,13 @@ class ExplorationObjective:
                 raise ValueError(f"unknown map '{name}' (allowed: {', '.join(MAPS)})")
         self.phi, self.reward_map = MAPS[uncertainty_map], MAPS[reward_map]
         self.epsilon = float(epsilon)
-        self.enabled = True
 
     @property
     def needs_disagreement(self) -> bool:
-        return self.enabled and self.epsilon > 0
+        return self.epsilon > 0
 
     def __call__(self, reward: torch.Tensor, disagreement: torch.Tensor | None) -> torch.Tensor:
         """reward (N,), disagreement (N,) or None -> per-step value (N,)."""
-        if not self.enabled:
-            return reward
         if disagreement is None or self.epsilon == 0:
             return self.reward_map(reward)
         return (1 - self.epsilon) * self.reward_map(reward) + self.epsilon * self.phi(disagreement)

@@ -70,7 +70,9 @@ class TrainingRun:
         self.run_dir = run_dir
         self.task = task or get_task(config.task, config.train.trial_length)
         self.device = resolve_device(config.device)
-        streams = np.random.SeedSequence(config.seed).spawn(7)
+        # Child i of a SeedSequence depends only on (seed, i): a stream added at the
+        # end leaves the others, and every earlier run's numbers, as they were.
+        streams = np.random.SeedSequence(config.seed).spawn(8)
         model_init = seeded_generator(streams[0], torch.device("cpu"))
         self.plan_generator = seeded_generator(streams[1], self.device)
         self.train_rng = np.random.default_rng(streams[2])
@@ -99,7 +101,11 @@ class TrainingRun:
             if config.agent == "explore-random":
                 self.unc_agent = RandomAgent(low, high, self.unc_rng)
             else:
-                self.unc_agent = build_mpc_agent(config, self.task, self.model, low, high, self.plan_generator)
+                # pi_u plans from its own generator, so collecting D_unc leaves the
+                # training planner's random numbers alone (with eps = 0 an
+                # explore-policy run then acts exactly as the PETS run of its seed).
+                self.unc_plan_generator = seeded_generator(streams[7], self.device)
+                self.unc_agent = build_mpc_agent(config, self.task, self.model, low, high, self.unc_plan_generator)
             self.epsilon_schedule = EpsilonSchedule(smoothing=ex.epsilon_smoothing)
             self.sampling = UncertaintySampling(
                 frequency=ex.uncertainty_sample_freq or config.train.trial_length,
@@ -397,6 +403,8 @@ class TrainingRun:
                 unc_rng=self.unc_rng.bit_generator.state,
                 unc_agent=self.unc_agent.state_dict(),
             )
+            if self.config.agent == "explore-policy":
+                state["unc_plan_generator"] = self.unc_plan_generator.get_state()
         return state
 
     def _load_exploration_state(self, state: dict) -> None:
@@ -410,6 +418,13 @@ class TrainingRun:
             self.sampling.load_state_dict(state["sampling"])
             self.unc_env = self.task.load_env_state(self.unc_env, state["unc_env"])
             self.unc_rng.bit_generator.state = state["unc_rng"]
+            if self.config.agent == "explore-policy":
+                if "unc_plan_generator" in state:
+                    self.unc_plan_generator.set_state(state["unc_plan_generator"].cpu())
+                else:
+                    # Saved by a version whose pi_u shared the training planner's
+                    # generator: keep sharing it, so the run resumes exactly.
+                    self.unc_agent.sampler.generator = self.plan_generator
             self.unc_agent.load_state_dict(state["unc_agent"])
 
     def load_checkpoint(self) -> bool:
