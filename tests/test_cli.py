@@ -76,3 +76,18 @@ def test_train_writes_the_run_directory_and_refuses_to_overwrite(cli, tmp_path):
     replaced = cli("train", "cartpole", "--seed", "1", "--steps", "210", *TINY, "--overwrite", cwd=tmp_path)
     assert replaced.returncode == 0, replaced.stderr
     assert "num_steps: 210" in (run / "config.yaml").read_text()
+
+
+def test_end_of_run_summary_counts_training_steps_and_every_interaction(cli, tmp_path):
+    """The summary line gives both counts: training steps, and all interactions including D_unc."""
+    import torch
+
+    out = tmp_path / "run"
+    result = cli("train", "cartpole", "--agent", "explore-random", "--preset", "tiny", "--steps", "260",
+                 "--out", str(out), "planner.population_size=20", "planner.num_iterations=1", "planner.horizon=5")
+    assert result.returncode == 0, result.stderr
+    state = torch.load(out / "checkpoints" / "state.pt", weights_only=False)
+    collected = state["exploration"]["uncertainty_env_steps"]
+    assert collected > 0
+    assert (f"260 training steps (200 of them the random trial) and {260 + collected} environment interactions "
+            f"in all ({collected} collecting D_unc)") in result.stdout

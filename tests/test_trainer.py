@@ -140,3 +140,24 @@ def test_fit_refits_normalizer():
     EnsembleTrainer(model, batch_size=64, num_epochs=1).fit(obs, action, next_obs, np.random.default_rng(0))
     raw = model.raw_input(obs, action)
     torch.testing.assert_close(model.normalizer.mean, raw.mean(dim=0, keepdim=True), atol=1e-4, rtol=1e-4)
+
+
+def test_fit_records_the_target_scale_for_the_normalized_disagreement():
+    """The normalized-variance option divides deltas by the std of the training targets per dim
+    (a constant dim keeps scale 1); the thesis's raw variance is unchanged by it."""
+    model = _model()
+    obs, action, next_obs = _linear_data(n=150)
+    next_obs = next_obs.clone()
+    next_obs[:, 1] = obs[:, 1] * 1.0 + (next_obs[:, 1] - obs[:, 1]) * 40  # one dim on a 40x larger scale
+    next_obs[:, 2] = obs[:, 2]  # a dim that never changes: its delta has std 0
+    EnsembleTrainer(model, batch_size=64, num_epochs=1).fit(obs, action, next_obs, np.random.default_rng(0))
+    deltas = (next_obs - obs).double().numpy()
+    expected = deltas.std(axis=0)
+    expected[2] = 1.0
+    np.testing.assert_allclose(model.target_scale.numpy(), expected, rtol=1e-5)
+    raw = model.disagreement(obs, action)
+    model.normalize_disagreement = True
+    means, _ = model.predict_all_members(obs, action)
+    scaled = (means / model.target_scale).var(dim=0, unbiased=True).mean(dim=-1)  # eq. 3.1 on scaled deltas
+    torch.testing.assert_close(model.disagreement(obs, action), scaled, rtol=1e-4, atol=1e-8)
+    assert not torch.allclose(raw, scaled)
