@@ -155,6 +155,54 @@ def test_reacher_forward_kinematics_match_mujoco():
     assert err64 < 1e-5 and err32 < 1e-5
 
 
+def _sphere(r):
+    return 4 / 3 * np.pi * r**3
+
+
+def _capsule(length, r):
+    return np.pi * r**2 * length + _sphere(r)
+
+
+# PETS reacher3d's links, from its geometry: (body, volume of its geoms in m^3), all at density 1000.
+_FINGER_SEGMENT = np.hypot(0.09137, 0.00495)
+REACHER3D_VOLUMES = {
+    "r_shoulder_pan_link": 2 * _sphere(0.05) + 2 * _sphere(0.03) + _capsule(0.6, 0.1),
+    "r_shoulder_lift_link": _capsule(0.2, 0.1),
+    "r_upper_arm_roll_link": _capsule(0.2, 0.02),
+    "r_upper_arm_link": _capsule(0.4, 0.06),
+    "r_elbow_flex_link": _capsule(0.04, 0.06),
+    "r_forearm_roll_link": _capsule(0.2, 0.02),
+    "r_forearm_link": _capsule(0.321, 0.05),
+    "r_wrist_flex_link": _capsule(0.04, 0.01),
+    "r_wrist_roll_link": _capsule(0.04, 0.01),
+    "r_gripper_palm_link": _capsule(0.04, 0.05),
+    "r_gripper_l_finger_link": _capsule(_FINGER_SEGMENT, 0.01),
+    "r_gripper_l_finger_tip_link": _capsule(0.09137, 0.01),
+    "r_gripper_r_finger_link": _capsule(_FINGER_SEGMENT, 0.01),
+    "r_gripper_r_finger_tip_link": _capsule(0.09137, 0.01),
+}
+
+
+def test_reacher_arm_has_the_mass_of_pets_reacher3d():
+    """The arm the thesis ran (46 kg at MuJoCo's default density), not the Pusher's lighter one
+    (density 300, another hand): every link's mass is 1000 kg/m^3 times its geoms' volume."""
+    model = get_task("reacher", 150).make_env().unwrapped.model
+    arm = [model.body(i).name for i in range(model.nbody) if model.body(i).name not in ("world", "goal")]
+    assert sorted(arm) == sorted(REACHER3D_VOLUMES)
+    for name, volume in REACHER3D_VOLUMES.items():
+        assert model.body(name).mass[0] == pytest.approx(1000 * volume, rel=1e-9), name
+    assert sum(model.body(name).mass[0] for name in arm) == pytest.approx(46.19, abs=0.01)
+    # The joints' inertia at rest: the shoulder pan sees the whole arm (about 3.57 kg m^2).
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    inertia = np.zeros((model.nv, model.nv))
+    if hasattr(data, "qM"):  # MuJoCo < 4: mj_fullM(m, dst, qM)
+        mujoco.mj_fullM(model, inertia, data.qM)
+    else:
+        mujoco.mj_fullM(model, data, inertia)
+    assert inertia[0, 0] > 3.5 and inertia[0, 0] > inertia[1, 1] > inertia[3, 3]
+
+
 def test_reacher_goal_is_new_each_episode_and_in_the_state():
     task = get_task("reacher", 5)
     assert task.no_delta_dims == (0,)

@@ -179,23 +179,68 @@ def _remove(spec: mujoco.MjSpec, element) -> None:
         element.delete()
 
 
+# PETS reacher3d's arm differs from the Pusher's in its mass (every geom at
+# MuJoCo's default density, not the Pusher's 300), its forearm (0.321 m, not
+# 0.291) and its hand: a short wrist-roll capsule and a palm with two
+# two-segment fingers instead of the Pusher's gripper bar and tip spheres.
+# Masses and inertias follow from these geoms (inertiafromgeom).
+REACHER_GEOM_DENSITY = 1000.0
+REACHER_FRICTION = (0.5, 0.1, 0.1)
+REACHER_FOREARM = (0.0, 0.0, 0.0, 0.321, 0.0, 0.0)  # "fa" capsule, from-to
+REACHER_WRIST_ROLL = ((-0.02, 0.0, 0.0, 0.02, 0.0, 0.0), 0.01)  # capsule from-to, radius
+REACHER_PALM = ((0.05, 0.0, -0.02, 0.05, 0.0, 0.02), 0.05)
+# Each finger: (name, body position on the palm, first segment's end, tip segment's end), radius 0.01.
+REACHER_FINGERS = (
+    ("r_gripper_l_finger", (0.07691, 0.03, 0.0), (0.09137, 0.00495, 0.0), (0.09137, 0.0, 0.0)),
+    ("r_gripper_r_finger", (0.07691, -0.03, 0.0), (0.09137, -0.00495, 0.0), (0.09137, 0.0, 0.0)),
+)
+REACHER_FINGER_RADIUS = 0.01
+
+
+def _capsule(body, fromto, radius: float, name: str = ""):
+    return body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=list(fromto), size=[radius, 0, 0])
+
+
+def _pets_hand(spec: mujoco.MjSpec) -> None:
+    """Replace the Pusher's gripper on the wrist-roll link by reacher3d's palm and fingers."""
+    wrist = spec.body("r_wrist_roll_link")
+    _remove(spec, spec.body("tips_arm"))
+    for geom in list(wrist.geoms):
+        _remove(spec, geom)
+    _capsule(wrist, REACHER_WRIST_ROLL[0], REACHER_WRIST_ROLL[1], name="wr")
+    palm = wrist.add_body(name="r_gripper_palm_link", pos=[0, 0, 0])
+    _capsule(palm, REACHER_PALM[0], REACHER_PALM[1], name="pl")
+    for name, pos, first_end, tip_end in REACHER_FINGERS:
+        finger = palm.add_body(name=f"{name}_link", pos=list(pos))
+        _capsule(finger, (0, 0, 0, *first_end), REACHER_FINGER_RADIUS)
+        tip = finger.add_body(name=f"{name}_tip_link", pos=list(first_end))
+        _capsule(tip, (0, 0, 0, *tip_end), REACHER_FINGER_RADIUS)
+
+
 def build_reacher_model(pusher_xml: str) -> mujoco.MjModel:
     """The 7-DOF reacher, derived from gymnasium's Pusher arm with MjSpec.
 
     The arm is the Pusher's (same links and joint axes), made the PETS
     ``reacher3d`` arm that the thesis ran: shoulder at y = -0.188, its joint
-    ranges, damping and +-20 torque motors, RK4 integration; the table, the
-    object and the Pusher's goal are removed; the goal is a mocap sphere (no
-    collision, no dynamics) and the end effector a site 0.16828 m along the
-    wrist (the point PETS's forward kinematics reaches). The kinematic
-    constants live in :mod:`mbexplore.tasks.reacher`, which the torch
-    forward kinematics share.
+    ranges, damping and +-20 torque motors, RK4 integration, its link
+    geometry and density (hence masses and inertias, see the constants above);
+    the table, the object and the Pusher's goal are removed; the goal is a
+    mocap sphere (no collision, no dynamics) and the end effector a site
+    0.16828 m along the wrist (the point PETS's forward kinematics reaches).
+    The kinematic constants live in :mod:`mbexplore.tasks.reacher`, which the
+    torch forward kinematics share.
     """
     spec = mujoco.MjSpec.from_file(pusher_xml)
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
     _remove(spec, spec.geom("table"))
     _remove(spec, spec.body("object"))
     _remove(spec, spec.body("goal"))
+    spec.geom("fa").fromto = list(REACHER_FOREARM)
+    _pets_hand(spec)
+    for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
+        for geom in body.geoms:
+            geom.density = REACHER_GEOM_DENSITY
+            geom.friction = list(REACHER_FRICTION)
     spec.body(reacher_task.LINK_NAMES[0]).pos = list(reacher_task.SHOULDER_POS)
     for name, (lo, hi), damping in zip(reacher_task.JOINT_NAMES, reacher_task.JOINT_RANGES, reacher_task.JOINT_DAMPING):
         joint = spec.joint(name)
