@@ -274,22 +274,31 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-SMOKE = ["--preset", "tiny", "--quiet", "--steps", "90", "train.trial_length=40"]
+SMOKE = ["--preset", "tiny", "--quiet", "--steps", "200", "train.trial_length=50"]
+SMOKE_CASES = [(name, "pets") for name in TASKS + VARIANTS] + [
+    (task, agent) for task in TASKS for agent in ("explore-random", "explore-policy")
+]
 
 
-@pytest.mark.parametrize("name", TASKS + VARIANTS)
-def test_cli_smoke_run(cli, tmp_path, name):
-    """A tiny run of every task and variant finishes and logs its episodes."""
+@pytest.mark.parametrize(("name", "agent"), SMOKE_CASES)
+def test_cli_smoke_run(cli, tmp_path, name, agent):
+    """A tiny run of every task and variant (and of both exploration agents on every task)
+    finishes and logs its episodes."""
     out = tmp_path / "run"
-    result = cli("train", name, *SMOKE, "--out", str(out), cwd=tmp_path)
+    result = cli("train", name, "--agent", agent, *SMOKE, "--out", str(out), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert json.loads((out / "status.json").read_text())["status"] == "finished"
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) >= 2 and int(rows[-1]["env_step"]) <= 90
+    assert len(rows) >= 3 and int(rows[-1]["env_step"]) <= 200
     assert all(np.isfinite(float(r["episode_reward"])) for r in rows)
-    assert (out / "checkpoints" / "model_00000090.pt").exists()
+    assert (out / "checkpoints" / "model_00000200.pt").exists()
     assert "task: " + name in (out / "config.yaml").read_text().replace("'", "")
+    if agent != "pets":
+        with open(out / "uncertainty.csv") as f:
+            trainings = list(csv.DictReader(f))
+        assert len(trainings) >= 2 and all(0 <= float(r["epsilon"]) <= 1 for r in trainings)
+        assert int(rows[-1]["uncertainty_env_steps"]) > 0
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
 
 
@@ -386,3 +395,26 @@ def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragme
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], result.stderr
+
+
+def test_video_without_an_opengl_backend_says_what_to_install(cli, tmp_path, trained_cheetah, monkeypatch):
+    """No usable headless GL (here: MUJOCO_GL names none that exists): one line, exit 2, no file."""
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    out = tmp_path / "cheetah.mp4"
+    result = cli("video", str(trained_cheetah), "--out", str(out), cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert "no headless OpenGL backend" in lines[0] and "no-such-backend" in lines[0]
+    assert "install EGL or OSMesa" in lines[0] and "MUJOCO_GL" in lines[0]
+    assert not out.exists()
+
+
+def test_training_with_a_mujoco_gl_mujoco_does_not_know_is_one_line(cli, tmp_path, monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    result = cli("train", "halfcheetah", "--preset", "tiny", "--quiet", "--out", str(tmp_path / "run"), cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert "MUJOCO_GL='no-such-backend'" in lines[0] and "egl or osmesa" in lines[0]
+    assert not (tmp_path / "run").exists()

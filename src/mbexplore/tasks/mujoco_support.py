@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import importlib.util
+import os
 from types import ModuleType
 from typing import Any
 
@@ -39,6 +40,13 @@ def mujoco_envs(task: str) -> ModuleType:
     except ImportError as err:
         raise ConfigError(
             f"task {task} needs MuJoCo, which is not installed ({err.name or err}): {INSTALL_HINT}"
+        ) from None
+    except RuntimeError as err:  # `import mujoco` refuses a MUJOCO_GL it does not know
+        if "MUJOCO_GL" not in str(err):
+            raise
+        raise ConfigError(
+            f"task {task}: MuJoCo does not start with MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} ({err}); "
+            "unset MUJOCO_GL, or set it to egl or osmesa (headless) or glfw"
         ) from None
     return module
 
