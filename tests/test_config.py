@@ -23,6 +23,29 @@ def test_thesis_cartpole_preset_carries_the_spec_table():
     assert cfg.train.random_steps == 200 and cfg.train.freq_model_checkpoint == 200
 
 
+# SPEC's table: trial length, total steps, train every, epochs / patience, batch, lr, wd, val ratio,
+# horizon, CEM population / elite ratio / iterations / alpha, model checkpoint every.
+SPEC_TABLE = {
+    "halfcheetah": (1000, 200_000, 1000, 12, 12, 32, 2.8e-4, 1e-4, 0.0, 15, 200, 0.16, 5, 0.12, 10_000),
+    "walker2d": (1000, 200_000, 1000, 15, 25, 32, 4e-4, 1.7e-4, 0.05, 15, 250, 0.1, 5, 0.1, 10_000),
+    "reacher": (150, 15_000, 150, 15, 15, 32, 4e-4, 1.7e-4, 0.05, 20, 250, 0.1, 5, 0.1, 600),
+}
+
+
+@pytest.mark.parametrize("agent", ["pets", "explore-random", "explore-policy"])
+@pytest.mark.parametrize("task", sorted(SPEC_TABLE))
+def test_thesis_mujoco_presets_carry_the_spec_table_for_every_agent(task, agent):
+    """Matched configs: every agent of a task runs the thesis's exploration settings (SPEC)."""
+    cfg = load_config(task, agent, known_tasks=KNOWN)
+    t, m, p = cfg.train, cfg.model_training, cfg.planner
+    got = (t.trial_length, t.num_steps, t.freq_train_model, m.num_epochs, m.patience, m.batch_size, m.lr,
+           m.weight_decay, m.validation_ratio, p.horizon, p.population_size, p.elite_ratio, p.num_iterations,
+           p.alpha, t.freq_model_checkpoint)
+    assert got == pytest.approx(SPEC_TABLE[task])
+    d = cfg.dynamics
+    assert (d.ensemble_size, d.num_elites, d.propagation, p.num_particles) == (5, 5, "random_model", 20)
+
+
 def test_overrides_are_typed_and_grouped():
     cfg = load_config("cartpole", overrides=["planner.horizon=20", "dynamics.ensemble_size=7", "dynamics.num_elites=3",
                                                "model_training.bootstrap=false", "train.freq_train_model=10"])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -418,3 +419,18 @@ def test_training_with_a_mujoco_gl_mujoco_does_not_know_is_one_line(cli, tmp_pat
     assert len(lines) == 1, result.stderr
     assert "MUJOCO_GL='no-such-backend'" in lines[0] and "egl or osmesa" in lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_evaluate_a_trained_cheetah_on_a_transfer_variant(cli, trained_cheetah, tmp_path):
+    """`mbexplore evaluate --task velocity_2`: the checkpoint plans for, and is scored by, the
+    velocity-tracking reward 10 exp(-0.3 |v - 2|) - 0.1 |a|^2 (positive per step unless |v - 2| > 9.4)."""
+    run = tmp_path / "run"
+    shutil.copytree(trained_cheetah, run)
+    result = cli("evaluate", str(run), "--checkpoint", "30", "--task", "velocity_2", "--episodes", "1", "--quiet",
+                 "--threads", "1", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    with open(run / "evaluation.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["checkpoint"], r["task_variant"]) for r in rows] == [("30", "velocity_2")]
+    steps = 30  # the run's trial length
+    assert 0 < float(rows[0]["return"]) <= 10 * steps
