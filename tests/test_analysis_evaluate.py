@@ -153,6 +153,13 @@ def test_uncertainty_scores_every_checkpoint_on_one_shared_dataset(trained_run, 
     assert data_file.stat().st_mtime_ns == first_mtime
     _, rows_other = read_rows(other / "checkpoint_uncertainty.csv")
     assert rows_other == rows
+    # The saved dataset's own values are accepted; others are refused, nothing rewritten.
+    assert main(["uncertainty", str(trained_run), "--trajectories", "10", "--data-seed", "0", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["uncertainty", str(trained_run), "--trajectories", "20", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "was collected with --trajectories 10 (asked: --trajectories 20)" in err[0]
+    assert data_file.stat().st_mtime_ns == first_mtime
 
 
 def test_uncertainty_bad_input(tmp_path, capsys):

@@ -97,7 +97,7 @@ def cmd_uncertainty(args) -> int:
         paths, overrides = _split_overrides(args.items)
         if overrides:
             raise AnalysisError(f"unexpected override '{overrides[0]}' (uncertainty takes run directories only)")
-        if args.trajectories < 1:
+        if args.trajectories is not None and args.trajectories < 1:
             raise AnalysisError(f"--trajectories must be >= 1 (got {args.trajectories})")
         _set_threads(args)
         runs = _load_runs(paths)
@@ -264,9 +264,10 @@ def register(subparsers) -> None:
     uncertainty.add_argument("items", nargs="+", metavar="RUN_DIR", help="run directories")
     uncertainty.add_argument("--data-dir", metavar="DIR",
                              help="where the datasets are kept (default: <run root>/_uncertainty_data)")
-    uncertainty.add_argument("--trajectories", type=int, default=10,
-                             help="random-policy trials in a newly collected dataset (default 10)")
-    uncertainty.add_argument("--data-seed", type=int, default=0, help="seed of a newly collected dataset (default 0)")
+    uncertainty.add_argument("--trajectories", type=int,
+                             help="random-policy trials in a newly collected dataset (default 10; a saved one is reused)")
+    uncertainty.add_argument("--data-seed", type=int,
+                             help="seed of a newly collected dataset (default 0; a saved one is reused)")
     uncertainty.add_argument("--d-unc-of", metavar="RUN_DIR",
                              help="score on this exploration run's D_unc (its last saved one) instead; "
                                   "writes checkpoint_uncertainty_d_unc.csv")

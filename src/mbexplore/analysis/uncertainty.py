@@ -85,11 +85,18 @@ def _write_npz(path: Path, **arrays: np.ndarray) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+DEFAULT_TRAJECTORIES, DEFAULT_DATA_SEED = 10, 0
+
+
 def load_or_collect_dataset(
-    task: Task, task_name: str, data_dir: Path, trajectories: int, seed: int
+    task: Task, task_name: str, data_dir: Path, trajectories: int | None = None, seed: int | None = None
 ) -> tuple[UncertaintyDataset, bool]:
     """The task's dataset in ``data_dir``, collected and saved (atomically) if it is not there yet.
 
+    ``trajectories`` / ``seed``: how a new dataset is collected (None: the
+    defaults). A saved dataset is reused as it is, so every run of a root is
+    scored on the same data; asking for other values than it was collected
+    with is an error rather than silently ignored.
     Returns the dataset and whether it was collected now.
     """
     path = data_dir / dataset_file_name(task_name)
@@ -100,7 +107,18 @@ def load_or_collect_dataset(
                     f"{path} does not hold {task_name} transitions (obs {data['obs'].shape[1:]}, "
                     f"action {data['action'].shape[1:]}); remove it or pass another --data-dir"
                 )
+            saved = {"--trajectories": int(data["trajectories"]), "--data-seed": int(data["seed"])}
+            asked = {"--trajectories": trajectories, "--data-seed": seed}
+            clashes = [f"{flag} {saved[flag]}" for flag, value in asked.items() if value is not None and value != saved[flag]]
+            if clashes:
+                raise AnalysisError(
+                    f"{path} was collected with {', '.join(clashes)} (asked: "
+                    + ", ".join(f"{flag} {value}" for flag, value in asked.items() if value is not None)
+                    + "); the runs of a root share one dataset: pass the same values, or remove it to collect anew"
+                )
             return UncertaintyDataset(path, data["obs"], data["action"], data["next_obs"]), False
+    trajectories = DEFAULT_TRAJECTORIES if trajectories is None else trajectories
+    seed = DEFAULT_DATA_SEED if seed is None else seed
     arrays = collect_random_dataset(task, trajectories, seed)
     _write_npz(path, **arrays, task=np.asarray(task_name), seed=np.asarray(seed), trajectories=np.asarray(trajectories))
     return UncertaintyDataset(path, arrays["obs"], arrays["action"], arrays["next_obs"]), True
@@ -146,8 +164,8 @@ def default_data_dir(runs: Sequence[RunRecord]) -> Path:
 def checkpoint_uncertainties(
     runs: Sequence[RunRecord],
     data_dir: Path | None = None,
-    trajectories: int = 10,
-    data_seed: int = 0,
+    trajectories: int | None = None,
+    data_seed: int | None = None,
     device: str = "auto",
     report: Callable[[str], None] | None = None,
     d_unc_of: RunRecord | None = None,
