@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import signal
 import sys
+import threading
+import time
 
 import pytest
 from conftest import run_cli
@@ -126,6 +130,69 @@ def test_ray_sweep_on_a_loopback_cluster(tmp_path, monkeypatch):
         run = out / "cartpole" / agent / "seed_0"
         assert status(run)["status"] == "finished" and status(run)["env_step"] == 210
     assert "2 finished" in table.stream.getvalue()
+
+
+def _processes_titled(fragment: str) -> list[int]:
+    """PIDs whose command line (a Ray worker's is its process title) contains ``fragment``."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/cmdline", "rb") as handle:
+                    if fragment.encode() in handle.read():
+                        pids.append(int(entry))
+            except OSError:
+                continue
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the Ray worker through /proc")
+def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, monkeypatch):
+    """A lost run (its worker process killed mid-run) is retried by Ray, resumes from its last
+    checkpoint and ends with exactly the results of an uninterrupted run."""
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    ray = pytest.importorskip("ray")
+    from ray._private import ray_constants
+
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
+    overrides = ["train.num_steps=330", *FAST]
+    reference = tmp_path / "reference"
+    start_run(load_config("cartpole", "pets", preset="tiny", overrides=["seed=0", *overrides]), reference).run(progress=False)
+    out = tmp_path / "sweep"
+    jobs = plan_sweep(["cartpole"], ["pets"], [0], out, preset="tiny", overrides=overrides)
+    run = out / "cartpole" / "pets" / "seed_0"
+    killed: list[int] = []
+
+    def kill_the_worker_after_a_checkpoint():
+        deadline = time.time() + 240
+        while time.time() < deadline and not killed:
+            try:
+                step = status(run).get("env_step", 0)
+            except (OSError, ValueError):
+                step = 0
+            workers = _processes_titled("ray::execute_job")
+            if step >= 250 and workers:  # resume state saved at the training of step 250
+                for pid in workers:
+                    os.kill(pid, signal.SIGKILL)
+                killed.extend(workers)
+            time.sleep(0.05)
+
+    ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, num_cpus=1, log_to_driver=False)
+    try:
+        killer = threading.Thread(target=kill_the_worker_after_a_checkpoint, daemon=True)
+        killer.start()
+        table = ProgressTable(jobs, stream=io.StringIO())
+        run_ray(jobs, table, cpus_per_run=1, max_retries=2, refresh=0.2)
+        killer.join(timeout=5)
+    finally:
+        ray.shutdown()
+    assert killed, "the run finished before its worker could be killed"
+    assert [row.state for row in table.rows.values()] == ["finished"]
+    assert status(run)["status"] == "finished" and status(run)["env_step"] == 330
+    assert _rows_without_wall_time(run) == _rows_without_wall_time(reference)
 
 
 @pytest.mark.parametrize(
