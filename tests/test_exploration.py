@@ -62,7 +62,10 @@ def test_epsilon_follows_eq_3_2_with_running_maximum():
     expected = [1.0, 0.5, 0.25, 1.0, 0.5, 0.0]  # a new maximum gives eps = 1
     assert [schedule.update(s) for s in sequence] == pytest.approx(expected)
     assert schedule.sigma_max == pytest.approx(0.8)
-    assert schedule.update(float("nan")) == 0.0  # a broken evaluation leaves eps unchanged
+    assert schedule.update(float("nan")) == 0.0  # a broken evaluation leaves eps unchanged ...
+    assert schedule.update(0.2) == pytest.approx(0.25)
+    assert schedule.update(float("nan")) == pytest.approx(0.25)  # ... also when it is not 0
+    assert schedule.sigma_max == pytest.approx(0.8)
 
 
 def test_smoothed_epsilon_is_an_ema_and_rate_one_is_the_thesis_law():
@@ -144,10 +147,11 @@ class RegionEnsemble(nn.Module):
         return mean, torch.full_like(mean, -20.0)
 
 
+@pytest.mark.parametrize("propagation", ["random_model", "fixed_model"])
 @pytest.mark.parametrize("side", [1.0, -1.0])
-def test_epsilon_one_heads_into_the_region_of_disagreement(side):
+def test_epsilon_one_heads_into_the_region_of_disagreement(side, propagation):
     model = DynamicsModel(RegionEnsemble(side), obs_dim=1, action_dim=1, obs_to_model_input=identity_obs,
-                          propagation="fixed_model")
+                          propagation=propagation)
     gen = torch.Generator().manual_seed(0)
     zero_reward = lambda a, s: torch.zeros(s.shape[0], 1)  # noqa: E731
     sampler = TrajectorySampler(model, zero_reward, no_termination, num_particles=10, generator=gen,
@@ -159,7 +163,7 @@ def test_epsilon_one_heads_into_the_region_of_disagreement(side):
     # Following the plan, the state (0.2 x the sum of the actions so far) is in
     # the region from the third step on. (Entering at step two needs a0 + a1 >
     # 1.5; many candidates tie there, so the CEM mean sits at that border.)
-    positions = 0.2 * side * np.cumsum(plan[:, 0])
+    positions = 0.2 * side * np.cumsum(plan[:, 0].numpy())
     assert (positions[2:] > 0.3).all(), positions
 
 
