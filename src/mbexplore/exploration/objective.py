@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import torch
 
+
 def _odd(transform: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], torch.Tensor]:
     """``sign(x) * f(|x|)``: ``f`` itself for x >= 0, mirrored (odd) below 0.
 
