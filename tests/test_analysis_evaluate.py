@@ -194,7 +194,7 @@ def test_uncertainty_on_an_exploration_runs_d_unc(trained_run, explore_run, tmp_
         np.testing.assert_array_equal(data["obs"], d_unc["obs"])
     obs, action = torch.as_tensor(d_unc["obs"]), torch.as_tensor(d_unc["action"])
     for run in (trained_run, explore_run):
-        columns, rows = read_rows(run / "checkpoint_uncertainty_d_unc.csv")
+        columns, rows = read_rows(run / "checkpoint_uncertainty_d_unc_explore-random_seed_1.csv")
         assert tuple(columns) == CHECKPOINT_UNCERTAINTY_COLUMNS
         assert [r["checkpoint"] for r in rows] == ["200", "260"]
         config = load_run_config(run / "config.yaml")
@@ -209,7 +209,7 @@ def test_uncertainty_on_an_exploration_runs_d_unc(trained_run, explore_run, tmp_
     # The exploration run's own last eq. 3.4 value was computed by its final model on this D_unc.
     with open(explore_run / "uncertainty.csv") as f:
         last = list(csv.DictReader(f))[-1]
-    _, own = read_rows(explore_run / "checkpoint_uncertainty_d_unc.csv")
+    _, own = read_rows(explore_run / "checkpoint_uncertainty_d_unc_explore-random_seed_1.csv")
     assert float(own[-1]["model_uncertainty"]) == pytest.approx(float(last["model_uncertainty"]), rel=1e-5)
 
 

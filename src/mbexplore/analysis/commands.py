@@ -270,7 +270,7 @@ def register(subparsers) -> None:
                              help="seed of a newly collected dataset (default 0; a saved one is reused)")
     uncertainty.add_argument("--d-unc-of", metavar="RUN_DIR",
                              help="score on this exploration run's D_unc (its last saved one) instead; "
-                                  "writes checkpoint_uncertainty_d_unc.csv")
+                                  "writes checkpoint_uncertainty_d_unc_<agent>_seed_<n>.csv (of that run)")
     uncertainty.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     uncertainty.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     uncertainty.add_argument("--quiet", action="store_true")

@@ -124,7 +124,10 @@ def load_or_collect_dataset(
     return UncertaintyDataset(path, arrays["obs"], arrays["action"], arrays["next_obs"]), True
 
 
-D_UNC_FILE = "checkpoint_uncertainty_d_unc.csv"
+def d_unc_file_name(source: RunRecord) -> str:
+    """Where scores on ``source``'s D_unc go in each scored run: one file per source, so a PETS run
+    can be compared on the D_unc of several exploration runs (``<agent>_seed_<n>`` of the source)."""
+    return f"checkpoint_uncertainty_d_unc_{source.agent}_seed_{source.seed}.csv"
 
 
 def d_unc_dataset(source: RunRecord, data_dir: Path) -> UncertaintyDataset:
@@ -173,7 +176,7 @@ def checkpoint_uncertainties(
     """Score every checkpoint of every run; writes ``checkpoint_uncertainty.csv`` in each run.
 
     With ``d_unc_of`` (an exploration run of the same task), the dataset is
-    that run's D_unc instead, and the rows go to :data:`D_UNC_FILE`.
+    that run's D_unc instead, and the rows go to :func:`d_unc_file_name`.
     Everything is checked (tasks, checkpoints, the device) before any
     dataset is collected or any file written.
     """
@@ -200,7 +203,7 @@ def checkpoint_uncertainties(
         dataset = d_unc_dataset(d_unc_of, data_dir)
         if report is not None:
             report(f"D_unc of {d_unc_of.label}: {len(dataset)} transitions -> {dataset.path}")
-        return _score_checkpoints(runs, {source_task: dataset}, tasks, where, D_UNC_FILE, report)
+        return _score_checkpoints(runs, {source_task: dataset}, tasks, where, d_unc_file_name(d_unc_of), report)
     datasets = {}
     for name, task in dynamics_of.items():
         try:
