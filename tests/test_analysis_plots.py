@@ -100,6 +100,11 @@ def test_epsilon_uncertainty_and_bar_figures(run_root, reference):
         expected = [np.mean([checkpoint_uncertainty_of(curve.label, seed, s) for seed in SEEDS[curve.label]])
                     for s in TRAININGS]
         np.testing.assert_allclose(curve.mean, expected)
+        per_seed = np.array([[checkpoint_uncertainty_of(curve.label, seed, s) for s in TRAININGS]
+                             for seed in SEEDS[curve.label]])
+        np.testing.assert_allclose(curve.low, per_seed.min(axis=0))  # the band on the log axis: min-max
+        np.testing.assert_allclose(curve.high, per_seed.max(axis=0))
+        assert np.all(curve.low > 0)
     assert unc.axes.get_yscale() == "log"
     assert unc.axes.get_ylabel() == "model uncertainty (eq. 3.4)"
 

@@ -59,6 +59,10 @@ class Curve:
     std: np.ndarray
     num_seeds: int
     reference: bool = False
+    # The shaded band, when not mean +- std (the uncertainty figure's log axis
+    # shows the seeds' min-max: mean - std goes below 0 where seeds differ tenfold).
+    low: np.ndarray | None = None
+    high: np.ndarray | None = None
 
 
 @dataclass
@@ -126,8 +130,10 @@ def aggregate(
     points: int = GRID_POINTS,
     smoothing: float = 0.0,
     upper: float | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Mean and std over seeds of curves ``(x, y)`` on a common grid.
+    with_range: bool = False,
+) -> tuple[np.ndarray, ...] | None:
+    """Mean and std over seeds of curves ``(x, y)`` on a common grid: (grid, mean, std),
+    and with ``with_range`` also the seeds' min and max at each grid point.
 
     With ``interpolate`` the grid is ``points`` steps evenly spaced from the
     earliest first x to the last x every seed reached, each seed linearly
@@ -157,10 +163,10 @@ def aggregate(
             return None
         values = np.stack([np.array([y[np.flatnonzero(x == g)[-1]] for g in grid]) for x, y in curves])
     mean, std = values.mean(axis=0), values.std(axis=0)
+    low, high = values.min(axis=0), values.max(axis=0)
     if smoothing > 0 and grid.size > 1:
-        mean = gaussian_filter1d(mean, smoothing, mode="nearest")
-        std = gaussian_filter1d(std, smoothing, mode="nearest")
-    return grid, mean, std
+        mean, std, low, high = (gaussian_filter1d(a, smoothing, mode="nearest") for a in (mean, std, low, high))
+    return (grid, mean, std, low, high) if with_range else (grid, mean, std)
 
 
 def _x_of(run: RunRecord, train_steps: np.ndarray, x_axis: str) -> np.ndarray:
@@ -183,7 +189,9 @@ def _draw_curve(ax, curve: Curve, color: str) -> None:
         return
     ax.plot(curve.x, curve.mean, color=color, linewidth=1.8, label=curve.label)
     if curve.num_seeds > 1:
-        ax.fill_between(curve.x, curve.mean - curve.std, curve.mean + curve.std, color=color, alpha=0.2, linewidth=0)
+        low = curve.mean - curve.std if curve.low is None else curve.low
+        high = curve.mean + curve.std if curve.high is None else curve.high
+        ax.fill_between(curve.x, low, high, color=color, alpha=0.2, linewidth=0)
 
 
 def _finish_legend(ax) -> None:
@@ -290,7 +298,7 @@ def plot_model_uncertainty(
     task: str, runs_by_agent: dict[str, list[RunRecord]], x_axis: str = "train"
 ) -> PlotResult | None:
     """Eq. 3.4 on the fixed random-policy dataset at every checkpoint, per agent."""
-    figure = _new_figure(f"{task}: model uncertainty on random-policy data",
+    figure = _new_figure(f"{task}: model uncertainty on random-policy data (mean; band: seeds' min-max)",
                          X_LABELS[x_axis].replace("steps", "steps at the checkpoint"),
                          "model uncertainty (eq. 3.4)")
     ax = figure.axes[0]
@@ -301,10 +309,11 @@ def plot_model_uncertainty(
             data = run.checkpoint_uncertainty()
             if data["checkpoint"].size:
                 seeds.append((_x_of(run, data["checkpoint"], x_axis), data["model_uncertainty"]))
-        summary = aggregate(seeds, interpolate=x_axis == "total")
+        summary = aggregate(seeds, interpolate=x_axis == "total", with_range=True)
         if summary is None:
             continue
-        curve = Curve(agent, *summary, num_seeds=len(seeds))
+        grid, mean, std, low, high = summary
+        curve = Curve(agent, grid, mean, std, num_seeds=len(seeds), low=low, high=high)
         result.curves.append(curve)
         _draw_curve(ax, curve, agent_color(agent))
         ax.plot(curve.x, curve.mean, "o", color=agent_color(agent), markersize=3)
