@@ -276,6 +276,10 @@ def test_chunked_all_member_forward_matches_one_piece(monkeypatch):
     torch.testing.assert_close(var, model.disagreement(obs, action), rtol=1e-5, atol=1e-8)
 
 
+class _Killed(Exception):
+    pass
+
+
 def test_resume_state_is_saved_after_every_training(tmp_path):
     """A kill loses at most freq_train_model steps: the full state follows every training;
     model snapshots still come only every freq_model_checkpoint steps."""
@@ -284,7 +288,17 @@ def test_resume_state_is_saved_after_every_training(tmp_path):
                          overrides=[*overrides, "train.freq_model_checkpoint=200"])
     directory = RunDirectory(tmp_path / "run")
     directory.path.mkdir()
-    TrainingRun(config, directory).run(progress=False, until=270)
+    killed = TrainingRun(config, directory)
+    step = killed._one_step
+
+    def one_step_then_die_at_270(bar):
+        step(bar)
+        if killed.env_step == 270:
+            raise _Killed  # as a kill at that step: the loop ends without saving anything more
+
+    killed._one_step = one_step_then_die_at_270
+    with pytest.raises(_Killed):
+        killed.run(progress=False)
     state = torch.load(directory.state_path, weights_only=False)
     assert state["env_step"] == 250  # the last training, not the last model checkpoint (200)
     assert [step for step, _ in directory.model_checkpoints()] == [200]

@@ -318,7 +318,7 @@ def test_exploration_run_resumes_exactly(tmp_path, one_thread):
     config = load_config("reacher", "explore-random", preset="tiny",
                          overrides=["train.num_steps=70", "train.trial_length=20", "train.freq_model_checkpoint=20"])
     start_run(config, tmp_path / "whole").run(progress=False)
-    start_run(config, tmp_path / "cut").run(progress=False, until=55)  # last checkpoint at 40
+    start_run(config, tmp_path / "cut").run(progress=False, until=55)  # paused mid-trial, between checkpoints
     resume_run(tmp_path / "cut").run(progress=False)
     for log in ("results.csv", "uncertainty.csv"):
         with open(tmp_path / "whole" / log) as f:
