@@ -398,17 +398,29 @@ def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragme
     assert len(lines) == 1 and fragment in lines[0], result.stderr
 
 
-def test_video_without_an_opengl_backend_says_what_to_install(cli, tmp_path, trained_cheetah, monkeypatch):
-    """No usable headless GL (here: MUJOCO_GL names none that exists): one line, exit 2, no file."""
+def test_video_with_a_mujoco_gl_mujoco_does_not_know_is_one_line(cli, tmp_path, trained_cheetah, monkeypatch):
+    """The same config error as training (MuJoCo's import refuses the value): one line, exit 2, no file."""
     monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
     out = tmp_path / "cheetah.mp4"
     result = cli("video", str(trained_cheetah), "--out", str(out), cwd=tmp_path)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
-    assert "no headless OpenGL backend" in lines[0] and "no-such-backend" in lines[0]
-    assert "install EGL or OSMesa" in lines[0] and "MUJOCO_GL" in lines[0]
+    assert "MUJOCO_GL='no-such-backend'" in lines[0] and "egl or osmesa" in lines[0]
     assert not out.exists()
+
+
+def test_no_working_opengl_backend_says_what_to_install(monkeypatch):
+    """Each candidate backend is probed in a subprocess; when none starts, the error names them and the fix."""
+    from mbexplore.render import VideoError, select_gl_backend
+
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    with pytest.raises(VideoError) as caught:
+        select_gl_backend()
+    message = str(caught.value)
+    assert "\n" not in message and "no headless OpenGL backend" in message and "no-such-backend" in message
+    assert "install EGL or OSMesa" in message and "MUJOCO_GL" in message
+    assert os.environ["MUJOCO_GL"] == "no-such-backend"  # nothing chosen behind the user's back
 
 
 def test_training_with_a_mujoco_gl_mujoco_does_not_know_is_one_line(cli, tmp_path, monkeypatch):

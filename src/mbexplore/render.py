@@ -130,7 +130,7 @@ def make_video(
 
     from mbexplore.config import ConfigError, load_run_config
     from mbexplore.runner.build import build_model, build_mpc_agent, resolve_device, seeded_generator
-    from mbexplore.tasks import MUJOCO_TASKS, get_task
+    from mbexplore.tasks import get_task
 
     run_dir = Path(run_dir)
     if episodes < 1:
@@ -147,9 +147,6 @@ def make_video(
     except KeyError as err:
         raise VideoError(str(err.args[0])) from None
     step, checkpoint_path = find_checkpoint(run_dir, checkpoint)
-    if config.task.partition(":")[0] in MUJOCO_TASKS:
-        # Before MuJoCo is first imported here: the import itself fails on a MUJOCO_GL it does not know.
-        select_gl_backend()
     try:
         env = task.make_env()
     except ConfigError as err:
@@ -161,6 +158,7 @@ def make_video(
         import imageio_ffmpeg  # noqa: F401  (imageio's mp4 writer)
     except ImportError:
         raise VideoError("writing mp4 needs imageio with ffmpeg: pip install 'mbexplore[video]'") from None
+    select_gl_backend()
     env.unwrapped.render_mode = "rgb_array"
 
     device = resolve_device("auto")

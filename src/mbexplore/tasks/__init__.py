@@ -31,9 +31,6 @@ TASKS: dict[str, Callable[[int], Task]] = {
 }
 """Task name -> factory taking the trial length (time limit) in steps."""
 
-MUJOCO_TASKS = ("halfcheetah", "walker2d", "reacher")
-"""The tasks simulated by MuJoCo (the ``mujoco`` extra; rendered to video)."""
-
 
 def get_task(name: str, trial_length: int) -> Task:
     """Build the task ``name`` (or ``<task>:<variant>``) with episodes of at most ``trial_length`` steps."""
@@ -63,4 +60,4 @@ def _register_with_gymnasium() -> None:
 
 _register_with_gymnasium()
 
-__all__ = ["MUJOCO_TASKS", "TASKS", "Task", "get_task"]
+__all__ = ["TASKS", "Task", "get_task"]
