@@ -15,22 +15,25 @@ from collections.abc import Callable
 import torch
 
 
-def _odd(transform: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], torch.Tensor]:
-    """``sign(x) * f(|x|)``: ``f`` itself for x >= 0, mirrored (odd) below 0.
-
-    The disagreement is never negative, but task rewards can be (half-cheetah's
-    control cost, the reacher's distance): ``log1p`` and ``sqrt`` as reward maps
-    would give NaN there, which CEM would silently rank last. Mirrored they stay
-    monotone, so a better reward still scores higher.
-    """
-    return lambda x: torch.sign(x) * transform(x.abs())
-
-
 MAPS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "identity": lambda x: x,
-    "log1p": _odd(torch.log1p),  # the thesis's default phi (4.1): tames compounding disagreement
-    "sqrt": _odd(torch.sqrt),
-    "tanh": torch.tanh,  # odd already
+    "log1p": torch.log1p,  # the thesis's default phi (4.1): tames compounding disagreement
+    "sqrt": torch.sqrt,
+    "tanh": torch.tanh,
+}
+"""The maps by name, as applied to the disagreement (phi): its input is a variance, never negative."""
+
+
+def _mirrored(transform: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``sign(x) * f(|x|)``: ``f`` itself for x >= 0, mirrored (odd) below 0."""
+    return lambda x: transform(x.abs()).copysign(x)
+
+
+# Task rewards can be negative (half-cheetah's control cost, the reacher's
+# distance): log1p and sqrt would give NaN there, which CEM would silently
+# rank last. Mirrored they stay monotone, so a better reward still scores higher.
+REWARD_MAPS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+    name: _mirrored(f) if name in ("log1p", "sqrt") else f for name, f in MAPS.items()
 }
 
 
@@ -39,7 +42,7 @@ class ExplorationObjective:
 
     Args:
         uncertainty_map: name of phi in :data:`MAPS`.
-        reward_map: name of the map applied to the reward.
+        reward_map: name of the map applied to the reward (:data:`REWARD_MAPS`).
         epsilon: the weight in [0, 1]; updated after every model training (eq. 3.2).
 
     With ``epsilon = 0`` no disagreement is computed at all and, with the
@@ -51,7 +54,7 @@ class ExplorationObjective:
         for name in (uncertainty_map, reward_map):
             if name not in MAPS:
                 raise ValueError(f"unknown map '{name}' (allowed: {', '.join(MAPS)})")
-        self.phi, self.reward_map = MAPS[uncertainty_map], MAPS[reward_map]
+        self.phi, self.reward_map = MAPS[uncertainty_map], REWARD_MAPS[reward_map]
         self.epsilon = float(epsilon)
 
     @property
