@@ -1,14 +1,15 @@
 """Planning time per step, mbexplore against mbrl-lib 0.2.0, same hyperparameters, same run.
 
     bash benchmarks/mbrl_lib/setup_venv.sh                 # once: mbrl-lib in /tmp/mbrl-venv
-    .venv/bin/python benchmarks/compare_mbrl_lib.py        # 3 rounds x 20 steps each side
+    .venv/bin/python benchmarks/compare_mbrl_lib.py        # both tasks, 3 rounds x 20 steps each side
     .venv/bin/python benchmarks/compare_mbrl_lib.py --record
     .venv/bin/python benchmarks/compare_mbrl_lib.py --rounds 1 --steps 2 --warmup 1 \\
         --override planner.population_size=20 --override planner.num_particles=5   # smoke
 
-Runs with mbexplore's virtualenv. Builds our four planners at the cart-pole
-preset (pets and the exploration agent with eps = 0.5, each in fp32 and bf16;
-see planning_speed.py) and, in the same run, mbrl-lib's PETS planner through
+Runs with mbexplore's virtualenv. For each task of ``--tasks`` (cart-pole,
+half-cheetah) builds our four planners at the task's preset (pets and the
+exploration agent with eps = 0.5, each in fp32 and bf16; see
+planning_speed.py) and, in the same run, mbrl-lib's PETS planner through
 ``benchmarks/mbrl_lib/plan_step.py`` in the mbrl-lib virtualenv (a
 subprocess). The two sides alternate: round r times ``--steps`` act() calls
 of each of our planners, then starts plan_step.py for ``--steps`` calls (it
@@ -28,17 +29,22 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
+import numpy as np
 import torch
 
 import benchlib
 import planning_speed as ps
 from mbexplore.config import ConfigError, ExperimentConfig
 from mbexplore.runner.allocator import keep_freed_memory
-from mbexplore.tasks import get_task
+from mbexplore.tasks import Task
 
 PLAN_STEP = benchlib.BENCH_DIR / "mbrl_lib" / "plan_step.py"
+
+# The tasks plan_step.py can build on the mbrl-lib side (its TASKS), as titled in RESULTS.md.
+TASK_TITLES = {"cartpole": "Cart-pole", "halfcheetah": "Half-cheetah"}
 
 # Issue 6's targets for the ratio mbrl-lib PETS time / our time, on its 2-core CPU.
 TARGETS = {("pets", "fp32"): 2.0, ("pets", "bf16"): 8.0, ("explore", "bf16"): 1.0}
@@ -46,6 +52,8 @@ TARGETS = {("pets", "fp32"): 2.0, ("pets", "bf16"): 8.0, ("explore", "bf16"): 1.
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tasks", default="cartpole,halfcheetah",
+                   help=f"comma-separated, of {', '.join(TASK_TITLES)} (default both; halfcheetah needs mbexplore[mujoco])")
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds (default 3)")
     p.add_argument("--steps", type=int, default=20, help="timed act() calls per planner per round (default 20)")
     p.add_argument("--warmup", type=int, default=3, help="untimed act() calls first, each side (default 3)")
@@ -109,44 +117,38 @@ def run_theirs(python: Path, flags: list[str], args, round_index: int) -> dict:
     return json.loads(lines[-1])
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    if not args.default_malloc:
-        keep_freed_memory()  # as `mbexplore train` does (src/mbexplore/runner/allocator.py)
-    python = mbrl_python(args)
-    if not python.exists():
-        print(f"compare_mbrl_lib: no mbrl-lib venv at {python}; run: bash benchmarks/mbrl_lib/setup_venv.sh",
-              file=sys.stderr)
-        return 2
-    info = benchlib.machine_info()
-    # planning_speed's case builder reads these fields.
-    ps_args = argparse.Namespace(preset=args.preset, device=args.device, seed=args.seed, override=args.override,
-                                 epsilon=args.epsilon)
-    cfg0 = ps.case_config("cartpole", "pets", "fp32", ps_args)
-    flags = plan_step_flags(cfg0)
-    task = get_task("cartpole", cfg0.train.trial_length)
+def compare_task(task: Task, args, python: Path, ps_args: argparse.Namespace) -> tuple[str, dict]:
+    """One task's alternating rounds, ours against mbrl-lib: the markdown body and the JSON report part."""
+    cfg0 = ps.case_config(task.name, "pets", "fp32", ps_args)
+    mirrored = plan_step_flags(cfg0)
+    flags = mirrored + ["--task", task.name]
     data = ps.random_transitions(task, 1000, args.seed)
-    cases = [ps.build_planning_case(task, agent, precision, data, ps_args)
-             for agent in args.agents.split(",") for precision in args.precisions.split(",")]
-    for case in cases:  # each case gets the same mirrored settings as the mbrl-lib side
-        assert plan_step_flags(case.cfg) == flags, case.label
-        case.act(args.warmup, record=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        if task.name != "cartpole":
+            # mbrl-lib 0.2.0 cannot build its own half-cheetah (see plan_step.py):
+            # its normalizer gets our random transitions, same observation layout.
+            transitions = Path(tmp) / f"{task.name}_transitions.npz"
+            np.savez(transitions, obs=data["obs"], action=data["action"], next_obs=data["next_obs"])
+            flags += ["--transitions", str(transitions)]
+        cases = [ps.build_planning_case(task, agent, precision, data, ps_args)
+                 for agent in args.agents.split(",") for precision in args.precisions.split(",")]
+        for case in cases:  # each case gets the same mirrored settings as the mbrl-lib side
+            assert plan_step_flags(case.cfg) == mirrored, case.label
+            case.act(args.warmup, record=False)
 
-    theirs_times: list[float] = []
-    theirs_meta = None
-    for r in range(args.rounds):
-        sides = ["ours", "theirs"] if r % 2 == 0 else ["theirs", "ours"]
-        for side in sides:
-            if side == "ours":
-                for case in cases:
-                    case.act(args.steps)
-            else:
-                out = run_theirs(python, flags, args, r)
-                theirs_meta = out
-                theirs_times += out["results"][0]["step_times_s"]
-        print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
+        theirs_times: list[float] = []
+        theirs_meta = None
+        for r in range(args.rounds):
+            sides = ["ours", "theirs"] if r % 2 == 0 else ["theirs", "ours"]
+            for side in sides:
+                if side == "ours":
+                    for case in cases:
+                        case.act(args.steps)
+                else:
+                    out = run_theirs(python, flags, args, r)
+                    theirs_meta = out
+                    theirs_times += out["results"][0]["step_times_s"]
+            print(f"{task.name}: round {r + 1}/{args.rounds} done", file=sys.stderr)
 
     theirs = benchlib.summarize(theirs_times)
     rows, report_rows = [], []
@@ -170,8 +172,9 @@ def main(argv=None) -> int:
     p = cfg0.planner
     shape = f"{p.population_size} x {p.num_particles} x {p.horizon} x {p.num_iterations}"
     body = (
-        f"Cart-pole planning per step, ours against mbrl-lib {theirs_meta['mbrl_version']} PETS "
-        f"(pop x particles x horizon x iters = {shape}, {cfg0.dynamics.ensemble_size} members of "
+        f"{TASK_TITLES.get(task.name, task.name)} planning per step, ours against mbrl-lib "
+        f"{theirs_meta['mbrl_version']} PETS (pop x particles x horizon x iters = {shape}, elite ratio "
+        f"{p.elite_ratio:g}, alpha {p.alpha:g}, {cfg0.dynamics.ensemble_size} members of "
         f"{cfg0.dynamics.num_hidden_layers} x {cfg0.dynamics.hidden_size} SiLU, {cfg0.dynamics.propagation}; "
         f"{args.rounds} alternating rounds x {args.steps} steps each side; torch threads "
         f"{torch.get_num_threads()} both sides; mbrl-lib side: torch {theirs_meta['torch_version']}, "
@@ -182,17 +185,52 @@ def main(argv=None) -> int:
         + f"\n\nmbrl-lib PETS: median {benchlib.fmt_ms(theirs['median_s'])} ms, q1–q3 "
           f"{benchlib.fmt_ms(theirs['q1_s'])}–{benchlib.fmt_ms(theirs['q3_s'])} ms over {theirs['n']} steps."
     )
-    print(body)
-    report = {"machine": info, "command": benchlib.command_line(), "args": vars(args), "plan_step_flags": flags,
-              "mbrl_lib": {**theirs, "step_times_s": theirs_times, "meta": {k: v for k, v in theirs_meta.items()
-                                                                            if k != "results"}},
+    report = {"task": task.name, "plan_step_flags": flags,
+              "mbrl_lib": {**theirs, "step_times_s": theirs_times,
+                           "meta": {k: v for k, v in theirs_meta.items() if k != "results"}},
               "ours": report_rows}
-    benchlib.write_json(args.json, report)
+    return body, report
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    if not args.default_malloc:
+        keep_freed_memory()  # as `mbexplore train` does (src/mbexplore/runner/allocator.py)
+    python = mbrl_python(args)
+    if not python.exists():
+        print(f"compare_mbrl_lib: no mbrl-lib venv at {python}; run: bash benchmarks/mbrl_lib/setup_venv.sh",
+              file=sys.stderr)
+        return 2
+    names = [t for t in args.tasks.split(",") if t]
+    unknown = [t for t in names if t not in TASK_TITLES]
+    if unknown:
+        raise ConfigError(f"--tasks: unknown {', '.join(unknown)}; allowed: {', '.join(TASK_TITLES)}")
+    tasks, skipped = ps.available_tasks(names, args.preset)
+    for name, why in skipped.items():
+        print(f"skipping {name}: {why}", file=sys.stderr)
+    if not tasks:
+        print("compare_mbrl_lib: no task to measure", file=sys.stderr)
+        return 1
+    info = benchlib.machine_info()
+    # planning_speed's case builder reads these fields.
+    ps_args = argparse.Namespace(preset=args.preset, device=args.device, seed=args.seed, override=args.override,
+                                 epsilon=args.epsilon)
+    bodies, reports = [], []
+    for task in tasks:
+        body, report = compare_task(task, args, python, ps_args)
+        print(body)
+        bodies.append(body)
+        reports.append(report)
+    benchlib.write_json(args.json, {"machine": info, "command": benchlib.command_line(), "args": vars(args),
+                                    "skipped": skipped, "tasks": reports})
     if args.record:
         smoke = args.rounds * args.steps < 20 or args.warmup < 3
         notes = [f"- overrides (both sides): {' '.join(args.override)}"] if args.override else []
-        benchlib.append_results(f"compare_mbrl_lib ({args.preset} cart-pole preset, device {args.device})", info,
-                                body, smoke=smoke, notes=notes, path=args.results_md)
+        notes += [f"- skipped {name}: {why}" for name, why in skipped.items()]
+        title = f"compare_mbrl_lib ({args.preset} preset: {', '.join(t.name for t in tasks)}; device {args.device})"
+        benchlib.append_results(title, info, "\n\n".join(bodies), smoke=smoke, notes=notes, path=args.results_md)
     return 0
 
 

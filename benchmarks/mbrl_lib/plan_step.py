@@ -1,9 +1,11 @@
-"""mbrl-lib 0.2.0's PETS planner on continuous cart-pole: median time of one act().
+"""mbrl-lib 0.2.0's PETS planner on cart-pole or half-cheetah: median time of one act().
 
 Run with the throwaway virtualenv of ``setup_venv.sh`` (never with mbexplore's):
 
     /tmp/mbrl-venv/bin/python benchmarks/mbrl_lib/plan_step.py --steps 20
     /tmp/mbrl-venv/bin/python benchmarks/mbrl_lib/plan_step.py --steps 20 --shape 350,20,15,5 --shape 100,20,15,5
+    /tmp/mbrl-venv/bin/python benchmarks/mbrl_lib/plan_step.py --task halfcheetah --transitions T.npz \\
+        --population 200 --elite-ratio 0.16 --alpha 0.12
 
 Everything is built through mbrl-lib's own Python API, as its PETS example
 does: ``mbrl.util.common.create_one_dim_tr_model`` instantiates a
@@ -12,6 +14,18 @@ does: ``mbrl.util.common.create_one_dim_tr_model`` instantiates a
 cart-pole reward and termination functions; and
 ``create_trajectory_optim_agent_for_model`` instantiates a
 ``TrajectoryOptimizerAgent`` with its ``CEMOptimizer``.
+
+Half-cheetah uses mbrl-lib's PETS half-cheetah pieces as its
+``pets_halfcheetah`` example configures them: ``reward_fns.halfcheetah``,
+``termination_fns.no_termination``, ``HalfCheetahEnv.preprocess_fn`` as the
+observation pre-processing (drop obs[0], sin/cos of the root angle) and
+``no_delta_list: [0]``. mbrl 0.2.0's wheel ships without the
+``half_cheetah.xml`` its environment loads, so the environment itself cannot be
+built from PyPI; only its spaces are needed for planning (18-dim observation,
+6 torques in [-1, 1]), and the normalizer's transitions come from
+``--transitions``, an ``.npz`` of random-action transitions (``obs``,
+``action``, ``next_obs``) that ``compare_mbrl_lib.py`` writes from mbexplore's
+own PETS half-cheetah, which has the same observation layout.
 
 The defaults are mbexplore's thesis cart-pole preset (the ``planner`` and
 ``dynamics`` sections of presets/tasks/cartpole/thesis.yaml and the schema
@@ -38,6 +52,19 @@ import time
 import warnings
 
 
+# mbrl-lib's names for each task's pieces (its conf/overrides/pets_*.yaml):
+# reward and termination functions, observation pre-processing, no-delta dims.
+TASKS = {
+    "cartpole": {"reward": "cartpole", "termination": "cartpole", "obs_process_fn": None, "no_delta_list": None},
+    "halfcheetah": {
+        "reward": "halfcheetah",
+        "termination": "no_termination",
+        "obs_process_fn": "mbrl.env.pets_halfcheetah.HalfCheetahEnv.preprocess_fn",
+        "no_delta_list": [0],
+    },
+}
+
+
 def _parse_shape(text: str) -> tuple[int, int, int, int]:
     parts = text.split(",")
     if len(parts) != 4:
@@ -50,6 +77,9 @@ def _parse_shape(text: str) -> tuple[int, int, int, int]:
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="cartpole", choices=sorted(TASKS), help="which mbrl-lib task (default cartpole)")
+    p.add_argument("--transitions", default=None,
+                   help=".npz with obs / action / next_obs for the normalizer (required for halfcheetah)")
     p.add_argument("--steps", type=int, default=20, help="timed act() calls (default 20)")
     p.add_argument("--warmup", type=int, default=3, help="untimed act() calls first (default 3)")
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's own)")
@@ -107,6 +137,28 @@ def _random_transitions(env, n: int, rng):
     )
 
 
+class _SpacesOnly:
+    """Stands in for an environment where mbrl-lib's planner only reads the spaces."""
+
+    def __init__(self, obs_dim: int, action_dim: int):
+        import numpy as np
+        from gymnasium.spaces import Box
+
+        self.observation_space = Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64)
+        self.action_space = Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
+
+
+def _load_transitions(path: str):
+    """The ``_random_transitions`` tuple from an .npz of obs / action / next_obs (rewards and flags zero)."""
+    import numpy as np
+
+    data = np.load(path)
+    obs = data["obs"].astype(np.float32)
+    n = len(obs)
+    return (obs, data["action"].astype(np.float32), data["next_obs"].astype(np.float32),
+            np.zeros(n, np.float32), np.zeros(n, bool), np.zeros(n, bool))
+
+
 def build_agent(args, shape, env, transitions):
     """mbrl-lib's PETS agent for ``shape`` = (population, particles, horizon, iterations)."""
     import omegaconf
@@ -156,7 +208,11 @@ def build_agent(args, shape, env, transitions):
                 "normalize": True,
                 "normalize_double_precision": True,
             },
-            "overrides": {"num_elites": args.ensemble_size},
+            "overrides": {
+                "num_elites": args.ensemble_size,
+                "obs_process_fn": TASKS[args.task]["obs_process_fn"],
+                "no_delta_list": TASKS[args.task]["no_delta_list"],
+            },
         }
     )
     dynamics_model = mbrl.util.common.create_one_dim_tr_model(cfg, obs_shape, act_shape)
@@ -164,8 +220,13 @@ def build_agent(args, shape, env, transitions):
 
     generator = torch.Generator(device=args.device)
     generator.manual_seed(args.seed)
+    pieces = TASKS[args.task]
     model_env = mbrl.models.ModelEnv(
-        env, dynamics_model, termination_fns.cartpole, reward_fns.cartpole, generator=generator
+        env,
+        dynamics_model,
+        getattr(termination_fns, pieces["termination"]),
+        getattr(reward_fns, pieces["reward"]),
+        generator=generator,
     )
     agent_cfg = omegaconf.OmegaConf.create(
         {
@@ -226,11 +287,17 @@ def main(argv=None) -> int:
     torch.manual_seed(args.seed)  # random_model propagation draws from torch's global generator
     rng = np.random.default_rng(args.seed)
 
-    # The same environment (and time limit) as mbrl-lib's handler builds for "cartpole_continuous".
     import gymnasium as gym
 
-    env = gym.wrappers.TimeLimit(cartpole_continuous.CartPoleEnv(), max_episode_steps=200)
-    transitions = _random_transitions(env, args.normalizer_samples, rng)
+    if args.task == "cartpole":
+        # The same environment (and time limit) as mbrl-lib's handler builds for "cartpole_continuous".
+        env = gym.wrappers.TimeLimit(cartpole_continuous.CartPoleEnv(), max_episode_steps=200)
+        transitions = _random_transitions(env, args.normalizer_samples, rng)
+    else:
+        if args.transitions is None:
+            raise SystemExit(f"--task {args.task} needs --transitions (an .npz with obs, action, next_obs)")
+        env = _SpacesOnly(obs_dim=18, action_dim=6)
+        transitions = _load_transitions(args.transitions)
     observations = transitions[0]
 
     shapes = args.shape or [(args.population, args.particles, args.horizon, args.iterations)]
@@ -253,7 +320,7 @@ def main(argv=None) -> int:
             }
         )
         print(
-            f"mbrl-lib pets {population}x{particles}x{horizon}x{iterations}: "
+            f"mbrl-lib pets {args.task} {population}x{particles}x{horizon}x{iterations}: "
             f"median {statistics.median(times) * 1000:.1f} ms/step over {len(times)} steps",
             file=sys.stderr,
         )
@@ -262,6 +329,7 @@ def main(argv=None) -> int:
 
     out = {
         "library": "mbrl-lib",
+        "task": args.task,
         "mbrl_version": mbrl.__version__,
         "torch_version": torch.__version__,
         "hydra_version": hydra.__version__,
