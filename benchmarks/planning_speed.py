@@ -50,6 +50,7 @@ import torch
 import benchlib
 from mbexplore.config import ConfigError, ExperimentConfig, load_config, task_presets
 from mbexplore.exploration import ExplorationObjective
+from mbexplore.models.ensemble import _INPLACE
 from mbexplore.runner.allocator import keep_freed_memory
 from mbexplore.runner.build import (
     PLANNING_DTYPES,
@@ -324,11 +325,20 @@ def flops_cases(task: Task, args) -> tuple[list[dict], list[dict]]:
             w = torch.randn(h, h, generator=gen).to(device=device, dtype=dtype)
             ab = a.view(members, rows_per_member, h)
             wb = torch.randn(members, h, h, generator=gen).to(device=device, dtype=dtype)
+            # The activation alone on one hidden layer's output, as the forward
+            # applies it (in place where it can): on CPUs with AMX, bf16 SiLU
+            # over a layer costs about as much as that layer's matmul, which
+            # bounds the forward's share of the matmul peak from above.
+            act_buf = torch.randn(rows, h, generator=gen).to(device=device, dtype=dtype)
+            activate = _INPLACE.get(type(model.ensemble.activation), model.ensemble.activation)
             with torch.inference_mode():
                 t_ens = statistics.median(time_call(planning_forward, args.flop_reps, device))
                 t_mm = statistics.median(time_call(lambda: torch.mm(a, w), args.flop_reps, device))
                 t_bmm = statistics.median(time_call(lambda: torch.bmm(ab, wb), args.flop_reps, device))
+                t_act = statistics.median(time_call(lambda: activate(act_buf), args.flop_reps, device))
             ens_flops, mm_flops = flops_per_row * rows, 2 * rows * h * h
+            # Matmuls at the plain mm's rate plus one activation per hidden layer, nothing else.
+            matmul_floor_s = ens_flops / (mm_flops / t_mm)
             results.append({
                 "task": task.name, "shape": shape, "precision": precision, "members": members,
                 "rows_per_member": rows_per_member, "rows": rows, "in": in_size, "hidden": h,
@@ -337,6 +347,8 @@ def flops_cases(task: Task, args) -> tuple[list[dict], list[dict]]:
                 "mm_s": t_mm, "mm_flops_per_s": mm_flops / t_mm, "bmm_s": t_bmm, "bmm_flops_per_s": mm_flops / t_bmm,
                 "share_of_mm_peak": (ens_flops / t_ens) / (mm_flops / t_mm),
                 "share_of_bmm_peak": (ens_flops / t_ens) / (mm_flops / t_bmm),
+                "activation_s_per_layer": t_act, "activation_s_per_forward": t_act * layers,
+                "share_bound_with_activation": matmul_floor_s / (matmul_floor_s + t_act * layers),
             })
             if args.compile and shape == "pets" and subset is None:
                 compiled.append(compile_case(task.name, precision, ensemble, x, args.flop_reps, device, t_ens))
@@ -398,11 +410,13 @@ def flops_table(rows: list[dict]) -> str:
     g = lambda x: f"{x / 1e9:.1f}"  # noqa: E731
     return benchlib.markdown_table(
         ["task", "shape", "precision", "members x rows", "GFLOP/forward", "forward ms", "forward GFLOP/s",
-         "mm GFLOP/s", "share of mm peak", "bmm GFLOP/s", "share of bmm peak"],
+         "mm GFLOP/s", "share of mm peak", "bmm GFLOP/s", "share of bmm peak", "activation ms/forward",
+         "bound: mm + activation only"],
         [[r["task"], r["shape"], r["precision"], f"{r['members']} x {r['rows_per_member']}",
           f"{r['flops_per_forward'] / 1e9:.2f}", benchlib.fmt_ms(r["ensemble_s"]), g(r["ensemble_flops_per_s"]),
           g(r["mm_flops_per_s"]), f"{100 * r['share_of_mm_peak']:.0f}%", g(r["bmm_flops_per_s"]),
-          f"{100 * r['share_of_bmm_peak']:.0f}%"] for r in rows])
+          f"{100 * r['share_of_bmm_peak']:.0f}%", benchlib.fmt_ms(r["activation_s_per_forward"]),
+          f"{100 * r['share_bound_with_activation']:.0f}%"] for r in rows])
 
 
 def compile_table(rows: list[dict]) -> str:
@@ -508,7 +522,11 @@ def main(argv=None) -> int:
     if report["flops"]:
         sections.append("Planning forward of the ensemble (pets: `DynamicsModel._plan_forward` on grouped members; "
                         "explore: `predict_all_members` in its row chunks; inference mode, planning workspace) "
-                        "against a plain matmul of the same dtype and rows x hidden x hidden size\n\n"
+                        "against a plain matmul of the same dtype and rows x hidden x hidden size. "
+                        "`activation ms/forward`: the hidden layers' activation alone (in place, one layer's "
+                        "rows x hidden, times the hidden layers); `bound`: the share of the mm peak a forward "
+                        "would reach if its matmuls ran at the mm rate and the activations were its only other "
+                        "cost\n\n"
                         + flops_table(report["flops"]))
     if report["compile"]:
         sections.append("torch.compile of the planning forward (reported only; not used by the library)\n\n"
