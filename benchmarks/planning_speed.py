@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 import benchlib
 from mbexplore.config import ConfigError, ExperimentConfig, load_config, task_presets
@@ -290,14 +291,14 @@ def ensemble_shapes(cfg: ExperimentConfig) -> dict[str, int]:
     }
 
 
-def flops_cases(task: Task, args) -> tuple[list[dict], list[dict]]:
+def flops_cases(task: Task, args) -> tuple[list[dict], list[dict], list[dict]]:
     cfg = case_config(task.name, "pets", "fp32", args)
     device = resolve_device(cfg.device)
     model = build_model(cfg, task, device, seeded_generator(np.random.SeedSequence(cfg.seed), torch.device("cpu")))
     d = cfg.dynamics
     in_size, out_size, h, layers = model.ensemble.in_size, model.ensemble.out_size, d.hidden_size, d.num_hidden_layers
     flops_per_row = 2 * (in_size * h + (layers - 1) * h * h + h * 2 * out_size)
-    results, compiled = [], []
+    results, compiled, fused_layers = [], [], []
     gen = torch.Generator().manual_seed(args.seed)
     for precision in args.precisions.split(","):
         dtype = PLANNING_DTYPES[precision]
@@ -350,9 +351,55 @@ def flops_cases(task: Task, args) -> tuple[list[dict], list[dict]]:
                 "activation_s_per_layer": t_act, "activation_s_per_forward": t_act * layers,
                 "share_bound_with_activation": matmul_floor_s / (matmul_floor_s + t_act * layers),
             })
+            if device.type == "cpu" and shape == "explore":
+                # At the row chunk the all-member forward runs in.
+                chunk = min(rows_per_member, model.planning_chunk_rows())
+                fused = fused_layer_case(task.name, precision, members, chunk, h, args.flop_reps, args.seed)
+                if fused is not None:
+                    fused_layers.append(fused)
             if args.compile and shape == "pets" and subset is None:
                 compiled.append(compile_case(task.name, precision, ensemble, x, args.flop_reps, device, t_ens))
-    return results, compiled
+    return results, compiled, fused_layers
+
+
+def fused_layer_case(task_name: str, precision: str, members: int, rows_per_member: int, hidden: int,
+                     reps: int, seed: int) -> dict | None:
+    """One hidden layer three ways, CPU only: as the planner runs it (baddbmm, then SiLU in
+    place), its matmul alone, and oneDNN's linear with SiLU fused as a post-op.
+
+    The fused op is PyTorch's private ``torch.ops.mkldnn._linear_pointwise`` (what
+    inductor's CPU freezing passes emit), with weights prepacked for the row count;
+    one call per member, since it has no batched form. None where it is missing.
+    """
+    lp = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+    reorder = getattr(torch.ops.mkldnn, "_reorder_linear_weight", None)
+    if lp is None or reorder is None or not torch.backends.mkldnn.is_available():
+        return None
+    dtype = PLANNING_DTYPES[precision]
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(members, rows_per_member, hidden, generator=gen).to(dtype)
+    w = (torch.randn(members, hidden, hidden, generator=gen) / math.sqrt(hidden)).to(dtype)
+    b = torch.randn(members, 1, hidden, generator=gen).to(dtype)
+    out = torch.empty(members, rows_per_member, hidden, dtype=dtype)
+    packed = [reorder(w[m].t().contiguous(), rows_per_member) for m in range(members)]
+    biases = [b[m, 0].contiguous() for m in range(members)]
+
+    def planner_layer():
+        return F.silu(torch.baddbmm(b, x, w, out=out), inplace=True)
+
+    def fused_layer():
+        return [lp(x[m], packed[m], biases[m], "swish", [], "") for m in range(members)]
+
+    with torch.inference_mode():
+        fused = torch.stack(fused_layer())
+        reference = planner_layer().clone()
+        max_diff = (fused.float() - reference.float()).abs().max().item()
+        t_planner = statistics.median(time_call(planner_layer, reps, torch.device("cpu")))
+        t_bmm = statistics.median(time_call(lambda: torch.bmm(x, w, out=out), reps, torch.device("cpu")))
+        t_fused = statistics.median(time_call(fused_layer, reps, torch.device("cpu")))
+    return {"task": task_name, "precision": precision, "members": members, "rows_per_member": rows_per_member,
+            "hidden": hidden, "planner_layer_s": t_planner, "bmm_s": t_bmm, "fused_s": t_fused,
+            "max_abs_diff": max_diff}
 
 
 def compile_case(task_name, precision, ensemble, x, reps, device, eager_s) -> dict:
@@ -419,6 +466,15 @@ def flops_table(rows: list[dict]) -> str:
           f"{100 * r['share_bound_with_activation']:.0f}%"] for r in rows])
 
 
+def fused_layer_table(rows: list[dict]) -> str:
+    return benchlib.markdown_table(
+        ["task", "precision", "members x rows", "planner layer ms", "matmul alone ms", "fused linear+SiLU ms",
+         "fused vs planner", "max abs diff"],
+        [[r["task"], r["precision"], f"{r['members']} x {r['rows_per_member']}", benchlib.fmt_ms(r["planner_layer_s"]),
+          benchlib.fmt_ms(r["bmm_s"]), benchlib.fmt_ms(r["fused_s"]),
+          benchlib.fmt_ratio(r["planner_layer_s"] / r["fused_s"]), f"{r['max_abs_diff']:.3g}"] for r in rows])
+
+
 def compile_table(rows: list[dict]) -> str:
     out = []
     for r in rows:
@@ -480,7 +536,8 @@ def main(argv=None) -> int:
         print("no task to measure", file=sys.stderr)
         return 1
     report: dict = {"machine": info, "command": benchlib.command_line(), "args": vars(args), "skipped": skipped,
-                    "planning": [], "training": [], "flops": [], "compile": []}
+                    "planning": [], "training": [], "flops": [], "compile": [],
+                    "fused_layer": []}
 
     if not args.skip_planning:
         cases = []
@@ -507,9 +564,10 @@ def main(argv=None) -> int:
 
     if not args.skip_flops:
         for task in tasks:
-            flops, compiled = flops_cases(task, args)
+            flops, compiled, fused = flops_cases(task, args)
             report["flops"] += flops
             report["compile"] += compiled
+            report["fused_layer"] += fused
 
     sections = []
     if report["planning"]:
@@ -528,6 +586,11 @@ def main(argv=None) -> int:
                         "would reach if its matmuls ran at the mm rate and the activations were its only other "
                         "cost\n\n"
                         + flops_table(report["flops"]))
+    if report["fused_layer"]:
+        sections.append("One hidden layer at the all-member forward's row chunk: as the planner runs it (baddbmm "
+                        "with the bias, then SiLU in place), its matmul alone, and oneDNN's linear with SiLU "
+                        "fused as a post-op (PyTorch's private `mkldnn._linear_pointwise`, prepacked weights, "
+                        "one call per member; reported only)\n\n" + fused_layer_table(report["fused_layer"]))
     if report["compile"]:
         sections.append("torch.compile of the planning forward (reported only; not used by the library)\n\n"
                         + compile_table(report["compile"]))

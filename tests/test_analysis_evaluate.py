@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from mbexplore.analysis.evaluate import episode_seeds, load_checkpoint_model, run_episodes
+from mbexplore.analysis.evaluate import already_evaluated, episode_seeds, load_checkpoint_model, run_episodes
 from mbexplore.analysis.runs import CHECKPOINT_UNCERTAINTY_COLUMNS, EVALUATION_COLUMNS
 from mbexplore.cli import main
 from mbexplore.config import load_run_config
@@ -69,6 +69,50 @@ def test_evaluate_writes_reproducible_rows_per_checkpoint(trained_run, capsys):
     assert main(["evaluate", str(trained_run), "--episodes", "1", "--quiet", *FAST_PLANNER]) == 0
     _, again = read_rows(trained_run / "evaluation.csv")
     assert again == rows
+
+
+def test_already_evaluated_needs_exactly_the_requested_episodes_of_the_seed():
+    def rows(checkpoint, variant, episodes, seed):
+        return [{"checkpoint": str(checkpoint), "task_variant": variant, "episode": str(e), "return": "1.0",
+                 "eval_seed": str(episode_seeds(seed, e)[0])} for e in episodes]
+
+    table = (rows(200, "default", [0, 1], 0) + rows(400, "default", [0], 0) + rows(600, "default", [0, 1], 7)
+             + rows(800, "velocity_2", [0, 1], 0) + rows(800, "default", [0, 1, 2], 0))
+    assert already_evaluated(table, episodes=2, seed=0) == {(200, "default"), (800, "velocity_2")}
+    assert already_evaluated(table, episodes=2, seed=7) == {(600, "default")}
+    assert already_evaluated(table, episodes=3, seed=0) == {(800, "default")}
+    assert already_evaluated([], episodes=1, seed=0) == set()
+
+
+@pytest.mark.slow
+def test_skip_done_continues_an_evaluation_without_redoing_it(trained_run, capsys):
+    run = trained_run.parent / "seed_skip"
+    shutil.copytree(trained_run, run)
+    (run / "evaluation.csv").unlink(missing_ok=True)
+    assert main(["evaluate", str(run), "--checkpoint", "200", "--episodes", "1", "--quiet", *FAST_PLANNER]) == 0
+    # Mark the stored return: a pair that is skipped keeps it, a recomputed one loses it.
+    columns, rows = read_rows(run / "evaluation.csv")
+    first = dict(rows[0])
+    rows[0]["return"] = "-12345.0"
+    with open(run / "evaluation.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+    assert main(["evaluate", str(run), "--checkpoint", "all", "--episodes", "1", "--skip-done", *FAST_PLANNER]) == 0
+    out = capsys.readouterr().out
+    assert "checkpoint 200 default: already in evaluation.csv, skipped" in out
+    _, after = read_rows(run / "evaluation.csv")
+    assert [(r["checkpoint"], r["return"]) for r in after][0] == ("200", "-12345.0")
+    assert [r["checkpoint"] for r in after] == ["200", "260"]
+
+    # Two episodes were never stored for 200: --skip-done recomputes it, to the first run's number.
+    assert main(["evaluate", str(run), "--checkpoint", "200", "--episodes", "2", "--skip-done", "--quiet",
+                 *FAST_PLANNER]) == 0
+    _, again = read_rows(run / "evaluation.csv")
+    at_200 = [r for r in again if r["checkpoint"] == "200"]
+    assert [r["episode"] for r in at_200] == ["0", "1"]
+    assert at_200[0]["return"] == first["return"]
 
 
 @pytest.mark.slow

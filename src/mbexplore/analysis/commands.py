@@ -82,7 +82,8 @@ def cmd_evaluate(args) -> int:
         runs = _load_runs(paths)
         plans = [plan_evaluation(run, args.checkpoint, args.variants or [], overrides, args.device) for run in runs]
         for plan in plans:
-            evaluate_run(plan, args.episodes, args.seed, report=lambda line: _say(args, line))
+            evaluate_run(plan, args.episodes, args.seed, report=lambda line: _say(args, line),
+                         skip_done=args.skip_done)
             _say(args, f"wrote {plan.run.path / 'evaluation.csv'}")
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
@@ -251,6 +252,9 @@ def register(subparsers) -> None:
     evaluate.add_argument("--task", dest="variants", action="append", metavar="VARIANT",
                           help="reward variant (default: the task's own, 'default'); repeat it, or 'all'")
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")
+    evaluate.add_argument("--skip-done", action="store_true",
+                          help="skip checkpoints and variants that evaluation.csv already holds with these "
+                               "--episodes and --seed (to continue an interrupted evaluation with the same command)")
     evaluate.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
                           help="where the model runs (default: the run's setting)")
     evaluate.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")

@@ -228,16 +228,46 @@ def plan_evaluation(
     return EvaluationPlan(run, config, task, select_checkpoints(run, checkpoint), resolve_variants(task, variants), where)
 
 
+def already_evaluated(rows: list[dict], episodes: int, seed: int) -> set[tuple[int, str]]:
+    """The (checkpoint, variant) pairs of ``rows`` that hold exactly episodes 0..episodes-1 of ``seed``.
+
+    An evaluation episode is fixed by (seed, episode) (:func:`episode_seeds`), so
+    such a pair would be recomputed to the same returns by the same command.
+    """
+    expected = {episode: episode_seeds(seed, episode)[0] for episode in range(episodes)}
+    found: dict[tuple[int, str], dict[int, int]] = {}
+    for r in rows:
+        found.setdefault((int(r["checkpoint"]), r["task_variant"]), {})[int(r["episode"])] = int(r["eval_seed"])
+    return {pair for pair, seeds in found.items() if seeds == expected}
+
+
 def evaluate_run(
-    plan: EvaluationPlan, episodes: int, seed: int, report: Callable[[str], None] | None = None
+    plan: EvaluationPlan,
+    episodes: int,
+    seed: int,
+    report: Callable[[str], None] | None = None,
+    skip_done: bool = False,
 ) -> list[dict]:
     """Evaluate every checkpoint and variant of ``plan``; ``evaluation.csv`` is rewritten
-    (atomically) after each checkpoint and variant, so it never holds half an evaluation."""
+    (atomically) after each checkpoint and variant, so it never holds half an evaluation.
+
+    ``skip_done`` leaves out the (checkpoint, variant) pairs that ``evaluation.csv``
+    already holds with the same episodes and seed (:func:`already_evaluated`), so an
+    interrupted evaluation continues where it stopped. It cannot tell rows written
+    with other planner overrides apart: those would be kept as they are.
+    """
     path = plan.run.path / "evaluation.csv"
+    done = already_evaluated(read_csv(path, EVALUATION_COLUMNS), episodes, seed) if skip_done else set()
     all_new = []
     for step, checkpoint_path in plan.checkpoints:
+        todo = [variant for variant in plan.variants if (step, variant) not in done]
+        if len(todo) < len(plan.variants) and report is not None:
+            skipped = [variant for variant in plan.variants if variant not in todo]
+            report(f"{plan.run.label} checkpoint {step} {', '.join(skipped)}: already in evaluation.csv, skipped")
+        if not todo:
+            continue
         model = load_checkpoint_model(plan.config, plan.task, checkpoint_path, plan.device)
-        for variant in plan.variants:
+        for variant in todo:
             results = run_episodes(plan.config, plan.task, model, variant, episodes, seed)
             new = [
                 {"checkpoint": step, "task_variant": variant, "episode": r.episode,
