@@ -20,7 +20,18 @@ from mbexplore.runner.run_dir import RunDirectory
 from mbexplore.tasks.base import identity_obs, no_termination
 
 
-class LinearEnsemble(nn.Module):
+class HandSetEnsemble(nn.Module):
+    """What DynamicsModel needs of an ensemble besides sizes: the forward, unclamped and clamped."""
+
+    def clamp_logvar(self, raw_logvar):
+        return raw_logvar  # fixed variances, no bounds
+
+    def forward(self, x, members=None, workspace=None):
+        mean, raw_logvar = self.forward_unclamped(x, members, workspace)
+        return mean, self.clamp_logvar(raw_logvar)
+
+
+class LinearEnsemble(HandSetEnsemble):
     """A hand-set ensemble: member b predicts ``W_b [s, a]`` with a tiny fixed variance."""
 
     def __init__(self, weights: torch.Tensor, logvar: float = -20.0):
@@ -29,7 +40,7 @@ class LinearEnsemble(nn.Module):
         self.in_size, self.ensemble_size, self.out_size = weights.shape[1], weights.shape[0], weights.shape[2]
         self.logvar = logvar
 
-    def forward(self, x, members=None, workspace=None):
+    def forward_unclamped(self, x, members=None, workspace=None):
         w = self.weights if members is None else self.weights[members]
         mean = torch.bmm(x, w)
         return mean, torch.full_like(mean, self.logvar)
@@ -131,7 +142,7 @@ def test_epsilon_zero_plans_exactly_what_pets_plans():
         obs = (obs + 0.1 * a.repeat(2)).astype(np.float32)
 
 
-class RegionEnsemble(nn.Module):
+class RegionEnsemble(HandSetEnsemble):
     """Members agree (delta = 0.2 a) except where x > 0.3 (or x < -0.3): there they disagree."""
 
     def __init__(self, side: float):
@@ -139,7 +150,7 @@ class RegionEnsemble(nn.Module):
         self.in_size, self.out_size, self.ensemble_size, self.side = 2, 1, 5, side
         self.offsets = torch.linspace(-1, 1, 5).view(5, 1, 1)
 
-    def forward(self, x, members=None, workspace=None):
+    def forward_unclamped(self, x, members=None, workspace=None):
         offsets = self.offsets if members is None else self.offsets[members]
         s, a = x[..., :1], x[..., 1:]
         in_region = (s * self.side > 0.3).to(x.dtype)
@@ -276,6 +287,38 @@ def test_chunked_all_member_forward_matches_one_piece(monkeypatch):
     torch.testing.assert_close(var, model.disagreement(obs, action), rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_planner_clamps_only_the_sampled_members_to_the_same_bits(monkeypatch, dtype):
+    """The all-member planning step clamps the log-variance of each particle's own member
+    only; that equals clamping all B x N rows and then selecting, bit for bit."""
+    from mbexplore.models import dynamics
+
+    model = _model(seed=7)
+    with torch.no_grad():  # raw log-variances on both sides of the bounds, so both softplus arms matter
+        model.ensemble.head.bias[..., 2:].uniform_(-14.0, 3.0, generator=torch.Generator().manual_seed(1))
+    model.set_planning_dtype(dtype)
+    monkeypatch.setattr(dynamics, "PLANNING_CHUNK_BYTES", 300 * 5 * 16 * dtype.itemsize)
+    n = 2 * model.planning_chunk_rows() + 37  # two full chunks and an odd tail
+    gen = torch.Generator().manual_seed(2)
+    obs, action = torch.randn(n, 2, generator=gen), torch.rand(n, 1, generator=gen) * 2 - 1
+    with torch.inference_mode():
+        mean_all, logvar_all = model.predict_all_members(obs, action, planning=True)  # every row clamped
+        assignment = model.draw_assignment(n, torch.Generator().manual_seed(4))
+        member = model.member_of_particle(assignment, n)
+        rows = torch.arange(n)
+        expected_mean, expected_logvar = mean_all[member, rows], logvar_all[member, rows]
+        noise = torch.randn(expected_mean.shape, generator=torch.Generator().manual_seed(5), dtype=expected_mean.dtype)
+        expected = model.to_next_obs(obs, expected_mean + torch.exp(0.5 * expected_logvar) * noise)
+
+        calls = []
+        clamp = model._planning_logvar
+        monkeypatch.setattr(model, "_planning_logvar", lambda raw: calls.append(raw.shape) or clamp(raw))
+        generator = torch.Generator().manual_seed(5)
+        next_obs, _ = model.step(obs, action, generator, assignment=assignment, with_disagreement=True)
+    assert calls == [torch.Size([n, 2])]  # N rows clamped, not B x N
+    assert torch.equal(next_obs, expected)
+
+
 class _Killed(Exception):
     pass
 
@@ -314,15 +357,17 @@ def test_resume_state_is_saved_after_every_training(tmp_path):
 
 
 def _count_member_evaluations(model, monkeypatch) -> list[int]:
-    """Patch the planning forward to record member x row evaluations per call."""
+    """Patch the ensemble's forward (every planning forward goes through it) to record
+    member x row evaluations per call."""
+    assert not model._planning_copy  # fp32: planning runs self.ensemble itself
     counts: list[int] = []
-    forward = model._plan_forward
+    forward = model.ensemble.forward_unclamped
 
-    def counting(x, members=None):
+    def counting(x, members=None, workspace=None):
         counts.append(x.shape[0] * x.shape[1])
-        return forward(x, members)
+        return forward(x, members, workspace)
 
-    monkeypatch.setattr(model, "_plan_forward", counting)
+    monkeypatch.setattr(model.ensemble, "forward_unclamped", counting)
     return counts
 
 

@@ -113,6 +113,22 @@ class DynamicsModel(nn.Module):
         mean, logvar = self._planning_copy[0](x.to(self.planning_dtype), members, workspace=self._planning_workspace)
         return mean.float(), logvar.float()
 
+    def _plan_forward_unclamped(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """All members on ``x`` (B, N, in) in ``planning_dtype``: mean in fp32, the raw
+        log-variance still in ``planning_dtype`` and unclamped (see :meth:`_planning_logvar`)."""
+        ensemble = self._planning_copy[0] if self._planning_copy else self.ensemble
+        mean, raw_logvar = ensemble.forward_unclamped(x.to(self.planning_dtype), workspace=self._planning_workspace)
+        return mean.float(), raw_logvar
+
+    def _planning_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
+        """The soft clamp of the planning ensemble on rows of :meth:`_plan_forward_unclamped`, in fp32.
+
+        Elementwise, in the same dtype as :meth:`_plan_forward` applies it, so the
+        selected rows get the values the full forward would have given them.
+        """
+        ensemble = self._planning_copy[0] if self._planning_copy else self.ensemble
+        return ensemble.clamp_logvar(raw_logvar).float()
+
     @property
     def ensemble_size(self) -> int:
         return self.ensemble.ensemble_size
@@ -152,12 +168,20 @@ class DynamicsModel(nn.Module):
 
         ``planning`` uses the planning precision; otherwise full fp32 weights.
         """
-        x = self.model_input(obs, action)
         if not planning:
+            x = self.model_input(obs, action)
             return self.ensemble(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
+        mean, raw_logvar = self._plan_all_members(obs, action)
+        return mean, self._planning_logvar(raw_logvar)
+
+    def _plan_all_members(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every member on every input in the planning precision, in row chunks on CPUs:
+        (N, O), (N, A) -> mean (B, N, O) in fp32 and the unclamped log-variance (B, N, O)
+        in ``planning_dtype`` (the planner clamps only the rows it samples from)."""
+        x = self.model_input(obs, action)
         chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
         parts = [
-            self._plan_forward(x[i : i + chunk].unsqueeze(0).expand(self.ensemble_size, -1, -1))
+            self._plan_forward_unclamped(x[i : i + chunk].unsqueeze(0).expand(self.ensemble_size, -1, -1))
             for i in range(0, max(1, x.shape[0]), chunk)
         ]
         if len(parts) == 1:
@@ -230,7 +254,7 @@ class DynamicsModel(nn.Module):
         if repeats > 1 and n % repeats:
             raise ValueError(f"{n} rows do not form groups of {repeats}")
         if self.propagation == "expectation":
-            mean, _ = self.predict_all_members(obs[::repeats], action[::repeats], planning=True)
+            mean, _ = self._plan_all_members(obs[::repeats], action[::repeats])  # no variance: no clamp
             prediction = mean[self.elites].mean(dim=0).repeat_interleave(repeats, dim=0)
             disagreement = self.disagreement_of(mean).repeat_interleave(repeats) if with_disagreement else None
             return self.to_next_obs(obs, prediction), disagreement
@@ -242,10 +266,12 @@ class DynamicsModel(nn.Module):
         # only when a group is larger than B (B x N / repeats < N evaluations).
         if with_disagreement or repeats > self.ensemble_size:
             # (B, N / repeats, O): every member on every distinct input.
-            mean_all, logvar_all = self.predict_all_members(obs[::repeats], action[::repeats], planning=True)
+            mean_all, raw_logvar_all = self._plan_all_members(obs[::repeats], action[::repeats])
             member = self.member_of_particle(assignment, n)
             group = torch.arange(n, device=obs.device) // repeats
-            mean, logvar = mean_all[member, group], logvar_all[member, group]
+            # Only each particle's own member's variance is sampled from: clamp
+            # (and widen to fp32) those N rows, not all B x N.
+            mean, logvar = mean_all[member, group], self._planning_logvar(raw_logvar_all[member, group])
             if with_disagreement:
                 disagreement = self.disagreement_of(mean_all).repeat_interleave(repeats)
         else:

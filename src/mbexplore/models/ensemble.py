@@ -120,6 +120,18 @@ class GaussianEnsemble(nn.Module):
 
         ``workspace`` (inference only) holds the hidden activations between calls.
         """
+        mean, raw_logvar = self.forward_unclamped(x, members, workspace)
+        return mean, self.clamp_logvar(raw_logvar)
+
+    def forward_unclamped(
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` without the soft clamp: mean and raw log-variance, (B', N, out) each.
+
+        The clamp is elementwise, so a caller that needs the log-variance of only
+        some rows (the exploration planner: each particle's own member among all B)
+        can select them first and clamp those alone, to the same values.
+        """
         if torch.is_grad_enabled():
             h = x
             for layer in self.hidden:
@@ -127,11 +139,15 @@ class GaussianEnsemble(nn.Module):
             out = self.head(h, members)
         else:
             out = self._inference_forward(x, members, workspace)
-        mean, raw_logvar = out[..., : self.out_size], out[..., self.out_size :]
-        # Soft clamp (PETS A.1): smooth, so gradients still flow near the bounds.
+        return out[..., : self.out_size], out[..., self.out_size :]
+
+    def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
+        """Soft clamp (PETS A.1) between the log-variance bounds, elementwise: (..., out) -> (..., out).
+
+        Smooth, so gradients still flow near the bounds.
+        """
         logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
-        return mean, logvar
+        return self.min_logvar + F.softplus(logvar - self.min_logvar)
 
     def _inference_forward(
         self, x: torch.Tensor, members: torch.Tensor | None, workspace: ForwardWorkspace | None = None
