@@ -246,8 +246,36 @@ def test_progress_table_reads_status_and_results(tmp_path):
     table.poll()
     lines = table.lines()
     assert "cartpole/pets/seed_0" in lines[1] and "running" in lines[1] and "250/400 ( 62%)" in lines[1]
-    assert lines[1].rstrip().endswith("42.5")  # the half-written last row is not read
+    assert lines[1].split()[-3] == "42.5"  # the half-written last row is not read (then s/step, left)
     assert "queued" in lines[2] and "0/400" in lines[2]
+
+
+def test_progress_table_estimates_the_time_left_from_the_steps_it_saw(tmp_path):
+    jobs = plan_sweep(["cartpole"], ["pets"], [0, 1], tmp_path, preset="tiny", steps=400, until=300)
+    run = RunDirectory(jobs[0].run_dir)
+    run.path.mkdir(parents=True)
+    now = [1000.0]
+    table = ProgressTable(jobs, stream=io.StringIO(), clock=lambda: now[0], started_at=0.0)
+    run.write_status("running", env_step=100, episodes=1)
+    table.poll()
+    header, first, queued = table.lines()[:3]
+    assert header.split()[-2:] == ["s/step", "left"]
+    assert first.split()[-2:] == ["-", "-"]  # no step seen yet: no rate
+    now[0] += 150.0
+    run.write_status("running", env_step=160, episodes=2)
+    table.poll()
+    first = table.lines()[1]
+    # 60 steps in 150 s: 2.5 s/step; 140 steps to its --until 300: 350 s.
+    assert first.split()[-3:] == ["2.50", "6", "min"]
+    assert table.lines()[2].split()[-2:] == ["-", "-"]  # queued
+    table.finish(jobs[0], {"outcome": "resumed", "finished": False, "env_step": 300})
+    assert table.lines()[1].split()[-2:] == ["-", "-"]  # paused: nothing left to estimate
+
+
+def test_duration_texts():
+    from mbexplore.analysis.sweep import _duration
+
+    assert [_duration(x) for x in (44.6, 90, 3599, 3600, 11_100)] == ["45 s", "2 min", "60 min", "1 h 00", "3 h 05"]
 
 
 def test_progress_table_skips_runs_already_at_the_until_step(tmp_path):

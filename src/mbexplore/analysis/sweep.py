@@ -247,6 +247,19 @@ class RunProgress:
     env_step: int = 0
     last_return: float | None = None
     error: str | None = None
+    first_seen: tuple[float, int] | None = None  # (time, env_step) when this sweep first saw it running
+
+    def seconds_per_step(self, now: float) -> float | None:
+        """Wall seconds per env step since this sweep first saw the run running (planning and training)."""
+        if self.first_seen is None or self.env_step <= self.first_seen[1]:
+            return None
+        return (now - self.first_seen[0]) / (self.env_step - self.first_seen[1])
+
+    @property
+    def target_step(self) -> int:
+        """Where this sweep stops the run: its ``--until`` step, else the run's end."""
+        total = self.job.num_steps
+        return min(total, self.job.until) if self.job.until is not None else total
 
 
 @dataclass
@@ -255,7 +268,8 @@ class ProgressTable:
 
     jobs: Sequence[SweepJob]
     stream: TextIO = field(default_factory=lambda: sys.stdout)
-    started_at: float = field(default_factory=time.time)
+    clock: Callable[[], float] = time.time
+    started_at: float | None = None  # default: the clock at construction
     rows: dict[str, RunProgress] = field(init=False)
     quiet_interval: float = 60.0
     _drawn_lines: int = field(default=0, init=False)
@@ -264,6 +278,8 @@ class ProgressTable:
     _last_print: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
+        if self.started_at is None:
+            self.started_at = self.clock()
         self.rows = {job.run_dir: RunProgress(job) for job in self.jobs}
         for row in self.rows.values():
             directory = RunDirectory(row.job.run_dir)
@@ -290,6 +306,8 @@ class ProgressTable:
                 touched = False
             if touched:
                 row.state = "running"
+                if row.first_seen is None:
+                    row.first_seen = (self.clock(), step)
 
     def finish(self, job: SweepJob, outcome: dict | None, error: BaseException | None = None) -> None:
         row = self.rows[job.run_dir]
@@ -306,15 +324,19 @@ class ProgressTable:
 
     def lines(self) -> list[str]:
         width = max(len("run"), *(len(r.job.label) for r in self.rows.values()))
-        out = [f"{'run':<{width}}  {'state':<8}  {'steps':>19}  {'last return':>11}"]
+        now = self.clock()
+        out = [f"{'run':<{width}}  {'state':<8}  {'steps':>19}  {'last return':>11}  {'s/step':>6}  {'left':>7}"]
         for row in self.rows.values():
             total = row.job.num_steps
             percent = 100.0 * row.env_step / total if total else 0.0
             steps = f"{row.env_step}/{total} ({percent:3.0f}%)"
             ret = "-" if row.last_return is None else f"{row.last_return:.1f}"
-            out.append(f"{row.job.label:<{width}}  {row.state:<8}  {steps:>19}  {ret:>11}")
+            rate = row.seconds_per_step(now) if row.state == "running" else None
+            per_step = "-" if rate is None else f"{rate:.2f}"
+            left = "-" if rate is None else _duration(rate * max(0, row.target_step - row.env_step))
+            out.append(f"{row.job.label:<{width}}  {row.state:<8}  {steps:>19}  {ret:>11}  {per_step:>6}  {left:>7}")
         counts = {s: sum(r.state == s for r in self.rows.values()) for s in ("finished", "paused", "skipped", "failed", "running", "queued")}
-        out.append(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f"; {time.time() - self.started_at:.0f} s")
+        out.append(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f"; {now - self.started_at:.0f} s")
         return out
 
     def draw(self, force: bool = False) -> None:
@@ -339,6 +361,16 @@ class ProgressTable:
     @property
     def failures(self) -> list[RunProgress]:
         return [r for r in self.rows.values() if r.state == "failed"]
+
+
+def _duration(seconds: float) -> str:
+    """A short wall-time estimate: 45 s, 12 min, 3 h 05."""
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    if seconds < 3600:
+        return f"{seconds / 60:.0f} min"
+    hours, minutes = divmod(int(round(seconds / 60)), 60)
+    return f"{hours} h {minutes:02d}"
 
 
 def _one_line(error: BaseException) -> str:
