@@ -71,16 +71,19 @@ def test_evaluate_writes_reproducible_rows_per_checkpoint(trained_run, capsys):
     assert again == rows
 
 
-def test_already_evaluated_needs_exactly_the_requested_episodes_of_the_seed():
+def test_already_evaluated_needs_the_requested_episodes_of_the_seed():
     def rows(checkpoint, variant, episodes, seed):
         return [{"checkpoint": str(checkpoint), "task_variant": variant, "episode": str(e), "return": "1.0",
                  "eval_seed": str(episode_seeds(seed, e)[0])} for e in episodes]
 
     table = (rows(200, "default", [0, 1], 0) + rows(400, "default", [0], 0) + rows(600, "default", [0, 1], 7)
              + rows(800, "velocity_2", [0, 1], 0) + rows(800, "default", [0, 1, 2], 0))
-    assert already_evaluated(table, episodes=2, seed=0) == {(200, "default"), (800, "velocity_2")}
+    # 400 holds only episode 0; 600 is of another seed; 800's three episodes include the two asked for.
+    assert already_evaluated(table, episodes=2, seed=0) == {(200, "default"), (800, "velocity_2"), (800, "default")}
     assert already_evaluated(table, episodes=2, seed=7) == {(600, "default")}
     assert already_evaluated(table, episodes=3, seed=0) == {(800, "default")}
+    assert already_evaluated(table, episodes=1, seed=0) == {(200, "default"), (400, "default"), (800, "velocity_2"),
+                                                             (800, "default")}
     assert already_evaluated([], episodes=1, seed=0) == set()
 
 
@@ -113,6 +116,11 @@ def test_skip_done_continues_an_evaluation_without_redoing_it(trained_run, capsy
     at_200 = [r for r in again if r["checkpoint"] == "200"]
     assert [r["episode"] for r in at_200] == ["0", "1"]
     assert at_200[0]["return"] == first["return"]
+    # Asking for fewer episodes than stored skips the pair and keeps all of them.
+    assert main(["evaluate", str(run), "--checkpoint", "all", "--episodes", "1", "--skip-done", "--quiet",
+                 *FAST_PLANNER]) == 0
+    _, kept = read_rows(run / "evaluation.csv")
+    assert kept == again
 
 
 @pytest.mark.slow

@@ -254,7 +254,7 @@ def register(subparsers) -> None:
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")
     evaluate.add_argument("--skip-done", action="store_true",
                           help="skip checkpoints and variants that evaluation.csv already holds with these "
-                               "--episodes and --seed (to continue an interrupted evaluation with the same command)")
+                               "--episodes (or more) of this --seed, e.g. to continue an interrupted evaluation")
     evaluate.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
                           help="where the model runs (default: the run's setting)")
     evaluate.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")

@@ -229,16 +229,17 @@ def plan_evaluation(
 
 
 def already_evaluated(rows: list[dict], episodes: int, seed: int) -> set[tuple[int, str]]:
-    """The (checkpoint, variant) pairs of ``rows`` that hold exactly episodes 0..episodes-1 of ``seed``.
+    """The (checkpoint, variant) pairs of ``rows`` that hold episodes 0..episodes-1 of ``seed`` (or more).
 
     An evaluation episode is fixed by (seed, episode) (:func:`episode_seeds`), so
-    such a pair would be recomputed to the same returns by the same command.
+    such a pair would be recomputed to the same returns by the same command; a
+    pair stored with more episodes keeps them.
     """
     expected = {episode: episode_seeds(seed, episode)[0] for episode in range(episodes)}
     found: dict[tuple[int, str], dict[int, int]] = {}
     for r in rows:
         found.setdefault((int(r["checkpoint"]), r["task_variant"]), {})[int(r["episode"])] = int(r["eval_seed"])
-    return {pair for pair, seeds in found.items() if seeds == expected}
+    return {pair for pair, seeds in found.items() if all(seeds.get(e) == s for e, s in expected.items())}
 
 
 def evaluate_run(
@@ -252,8 +253,8 @@ def evaluate_run(
     (atomically) after each checkpoint and variant, so it never holds half an evaluation.
 
     ``skip_done`` leaves out the (checkpoint, variant) pairs that ``evaluation.csv``
-    already holds with the same episodes and seed (:func:`already_evaluated`), so an
-    interrupted evaluation continues where it stopped. It cannot tell rows written
+    already holds with these episodes (or more) of this seed (:func:`already_evaluated`),
+    so an interrupted evaluation continues where it stopped. It cannot tell rows written
     with other planner overrides apart: those would be kept as they are.
     """
     path = plan.run.path / "evaluation.csv"
