@@ -186,3 +186,42 @@ def test_workspace_forward_equals_the_plain_one_across_shapes(dtype):
             reused = ensemble(x, members, workspace=workspace)
         for a, b in zip(plain, reused):
             assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("activation", ["silu", "relu", "tanh", "elu"])
+def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation):
+    """The bf16 planning copy with its biases inside the matmuls gives the plain bf16 copy's
+    outputs to within bf16 rounding, for every activation and for a members subset."""
+    import copy
+
+    from mbexplore.models.ensemble import FOLD_ALIGN, FoldedBiasEnsemble, ForwardWorkspace
+
+    ensemble = GaussianEnsemble(7, 3, ensemble_size=5, hidden_size=40, num_hidden_layers=3, activation=activation,
+                                generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        for i, layer in enumerate([*ensemble.hidden, ensemble.head]):
+            layer.bias.normal_(std=0.5, generator=torch.Generator().manual_seed(20 + i))
+    folded = FoldedBiasEnsemble(ensemble, torch.bfloat16)
+    plain_bf16 = copy.deepcopy(ensemble).to(torch.bfloat16)
+    # Widths: inputs + ones rounded up to the alignment; the head keeps its 2 x out outputs.
+    assert [tuple(w.shape[1:]) for w in folded.weights] == [(FOLD_ALIGN, 64), (64, 64), (64, 64), (64, 6)]
+    gen = torch.Generator().manual_seed(3)
+    workspace = ForwardWorkspace()
+    for members in (None, torch.tensor([1, 3])):
+        batch = 5 if members is None else 2
+        x = torch.randn(batch, 300, 7, generator=gen)
+        with torch.inference_mode():
+            exact_mean, exact_logvar = ensemble(x, members)
+            ref_mean, ref_logvar = plain_bf16(x.bfloat16(), members)
+            mean, logvar = folded(x, members, workspace=workspace)
+        assert mean.dtype == torch.bfloat16 and mean.shape == (batch, 300, 3) and logvar.shape == (batch, 300, 3)
+        # Against the unfolded bf16 copy: the same weights, only the bias added at another
+        # point of the fp32 accumulation, so a few bf16 ulps at most.
+        scale = ref_mean.float().abs().amax().item()
+        torch.testing.assert_close(mean.float(), ref_mean.float(), rtol=0, atol=0.03 * scale)
+        torch.testing.assert_close(logvar.float(), ref_logvar.float(), rtol=0, atol=0.06)
+        # And no farther from the fp32 ensemble than the plain bf16 copy is.
+        folded_error = (mean.float() - exact_mean).abs().mean()
+        plain_error = (ref_mean.float() - exact_mean).abs().mean()
+        assert folded_error <= 1.5 * plain_error + 1e-6, (folded_error, plain_error)
+        assert torch.all(logvar.float() <= ensemble.max_logvar + 1e-2) and torch.all(logvar.float() >= ensemble.min_logvar - 1e-2)

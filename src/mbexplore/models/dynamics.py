@@ -18,13 +18,12 @@ costs one member evaluation.
 
 from __future__ import annotations
 
-import copy
 import math
 
 import torch
 from torch import nn
 
-from mbexplore.models.ensemble import EnsembleLinear, ForwardWorkspace, GaussianEnsemble
+from mbexplore.models.ensemble import EnsembleLinear, FoldedBiasEnsemble, ForwardWorkspace, GaussianEnsemble
 from mbexplore.models.normalizer import Normalizer
 from mbexplore.tasks.base import ObsTransform
 
@@ -78,7 +77,7 @@ class DynamicsModel(nn.Module):
         # CPUs with AMX/AVX512-BF16 and on GPUs); states and returns stay fp32.
         # The copy is not a submodule, so it is neither trained nor checkpointed.
         self.planning_dtype = torch.float32
-        self._planning_copy: list[GaussianEnsemble] = []
+        self._planning_copy: list[FoldedBiasEnsemble] = []
         self._planning_workspace = ForwardWorkspace()
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
         self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
@@ -99,7 +98,7 @@ class DynamicsModel(nn.Module):
         self._planning_copy.clear()
         if self.planning_dtype != torch.float32:
             with torch.no_grad():
-                self._planning_copy.append(copy.deepcopy(self.ensemble).to(self.planning_dtype).requires_grad_(False))
+                self._planning_copy.append(FoldedBiasEnsemble(self.ensemble, self.planning_dtype))
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         result = super().load_state_dict(state_dict, strict=strict, assign=assign)
@@ -110,14 +109,14 @@ class DynamicsModel(nn.Module):
         """The ensemble forward used in planning, in ``planning_dtype``; outputs in fp32."""
         if not self._planning_copy:
             return self.ensemble(x, members, workspace=self._planning_workspace)
-        mean, logvar = self._planning_copy[0](x.to(self.planning_dtype), members, workspace=self._planning_workspace)
+        mean, logvar = self._planning_copy[0](x, members, workspace=self._planning_workspace)
         return mean.float(), logvar.float()
 
     def _plan_forward_unclamped(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """All members on ``x`` (B, N, in) in ``planning_dtype``: mean in fp32, the raw
         log-variance still in ``planning_dtype`` and unclamped (see :meth:`_planning_logvar`)."""
         ensemble = self._planning_copy[0] if self._planning_copy else self.ensemble
-        mean, raw_logvar = ensemble.forward_unclamped(x.to(self.planning_dtype), workspace=self._planning_workspace)
+        mean, raw_logvar = ensemble.forward_unclamped(x, workspace=self._planning_workspace)
         return mean.float(), raw_logvar
 
     def _planning_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:

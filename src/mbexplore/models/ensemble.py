@@ -200,3 +200,102 @@ class GaussianEnsemble(nn.Module):
         if self.learn_logvar_bounds:
             loss = loss + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
         return loss
+
+
+FOLD_ALIGN = 32
+"""Widths of the folded planning layers are rounded up to a multiple of this. The AMX
+bf16 matmul of this CPU is fastest on multiples of 32: at the cart-pole all-member
+chunk (5 x 3,145 rows) a 224 x 224 bmm took 1.14 ms, 200 x 200 1.40 ms, 201 x 201
+1.60 ms (medians of 15, one thread)."""
+
+
+def _aligned(width: int) -> int:
+    return -(-width // FOLD_ALIGN) * FOLD_ALIGN
+
+
+class FoldedBiasEnsemble:
+    """A reduced-precision inference copy of a :class:`GaussianEnsemble` whose biases
+    ride inside the matmuls.
+
+    Each layer's input carries a column of ones after its real features, and the
+    layer's weight a matching row holding the bias, zero-padded to widths that are
+    multiples of :data:`FOLD_ALIGN`; so a layer is one ``bmm`` and the activation,
+    with no separate pass that writes the bias. A hidden layer's zero weight columns
+    give zero outputs, which every activation of :data:`ACTIVATIONS` keeps at zero,
+    and its ones column is written back after the activation. Measured per hidden
+    layer at the cart-pole all-member chunk (5 x 3,145 rows, bf16, one thread):
+    baddbmm + SiLU 3.78 ms, folded bmm + SiLU + ones 3.37 ms.
+
+    The weights and biases are the ensemble's, cast to ``dtype`` as a plain copy
+    would cast them; the bias is added inside the matmul's fp32 accumulation instead
+    of after it, so the outputs agree with the unfolded copy to the dtype's rounding,
+    not bit for bit. Rebuilt after every training (``DynamicsModel.weights_changed``).
+
+    Args:
+        ensemble: the trained fp32 ensemble.
+        dtype: the planning dtype (torch.bfloat16 or torch.float16).
+    """
+
+    def __init__(self, ensemble: GaussianEnsemble, dtype: torch.dtype):
+        self.in_size, self.out_size, self.ensemble_size = ensemble.in_size, ensemble.out_size, ensemble.ensemble_size
+        self.dtype = dtype
+        self.activation = ensemble.activation
+        layers = [*ensemble.hidden, ensemble.head]
+        self.weights: list[torch.Tensor] = []  # (B, K, M) per layer
+        self.ones_columns: list[int] = []  # where each hidden layer's output keeps its ones
+        width = ensemble.in_size
+        with torch.no_grad():
+            for i, layer in enumerate(layers):
+                weight, bias = layer.weight.detach(), layer.bias.detach()
+                outputs = weight.shape[-1]
+                is_head = i == len(layers) - 1
+                folded = torch.zeros(weight.shape[0], _aligned(width + 1), outputs if is_head else _aligned(outputs + 1),
+                                     dtype=weight.dtype, device=weight.device)
+                folded[:, :width, :outputs] = weight
+                folded[:, width, :outputs] = bias[:, 0]
+                self.weights.append(folded.to(dtype))
+                if not is_head:
+                    self.ones_columns.append(outputs)
+                width = outputs
+            self.min_logvar = ensemble.min_logvar.detach().to(dtype)
+            self.max_logvar = ensemble.max_logvar.detach().to(dtype)
+        self._activate = _INPLACE.get(type(self.activation), self.activation)
+
+    @property
+    def widest_layer(self) -> int:
+        return max(w.shape[-1] for w in self.weights)
+
+    def __call__(self, x, members=None, workspace=None):
+        return self.forward(x, members, workspace)
+
+    def forward(
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (B', N, in), any float dtype -> mean, logvar (B', N, out) in ``dtype``."""
+        mean, raw_logvar = self.forward_unclamped(x, members, workspace)
+        return mean, self.clamp_logvar(raw_logvar)
+
+    def forward_unclamped(
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` without the log-variance clamp (see :meth:`GaussianEnsemble.forward_unclamped`)."""
+        weights = self.weights if members is None else [w[members] for w in self.weights]
+        batch, rows = x.shape[0], x.shape[1]
+        h = torch.zeros(batch, rows, weights[0].shape[1], dtype=self.dtype, device=x.device)
+        h[..., : self.in_size] = x
+        h[..., self.in_size] = 1.0
+        buffers = workspace.pair(batch * rows * self.widest_layer, self.dtype, x.device) if workspace else None
+        for i, (weight, ones) in enumerate(zip(weights[:-1], self.ones_columns)):
+            out = None
+            if buffers is not None:
+                width = weight.shape[-1]
+                out = buffers[i % 2][: batch * rows * width].view(batch, rows, width)
+            h = self._activate(torch.bmm(h, weight, out=out))
+            h[..., ones] = 1.0
+        out = torch.bmm(h, weights[-1])
+        return out[..., : self.out_size], out[..., self.out_size :]
+
+    def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
+        """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`, with the bounds in ``dtype``."""
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
+        return self.min_logvar + F.softplus(logvar - self.min_logvar)
