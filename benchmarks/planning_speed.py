@@ -51,7 +51,7 @@ import torch.nn.functional as F
 import benchlib
 from mbexplore.config import ConfigError, ExperimentConfig, load_config, task_presets
 from mbexplore.exploration import ExplorationObjective
-from mbexplore.models.ensemble import _INPLACE
+from mbexplore.models.ensemble import _INPLACE, _aligned
 from mbexplore.runner.allocator import keep_freed_memory
 from mbexplore.runner.build import (
     PLANNING_DTYPES,
@@ -364,12 +364,16 @@ def flops_cases(task: Task, args) -> tuple[list[dict], list[dict], list[dict]]:
 
 def fused_layer_case(task_name: str, precision: str, members: int, rows_per_member: int, hidden: int,
                      reps: int, seed: int) -> dict | None:
-    """One hidden layer three ways, CPU only: as the planner runs it (baddbmm, then SiLU in
-    place), its matmul alone, and oneDNN's linear with SiLU fused as a post-op.
+    """One hidden layer, CPU only, three ways: as the planner runs it, its matmul alone, and
+    oneDNN's linear with SiLU fused as a post-op.
 
-    The fused op is PyTorch's private ``torch.ops.mkldnn._linear_pointwise`` (what
-    inductor's CPU freezing passes emit), with weights prepacked for the row count;
-    one call per member, since it has no batched form. None where it is missing.
+    The planner's layer: fp32 ``bmm``, bias added in place, SiLU in place
+    (``GaussianEnsemble._inference_forward``); bf16 / fp16 the folded copy's ``bmm``
+    on widths padded for the bias row and the ones column, SiLU in place, ones
+    written back (``FoldedBiasEnsemble``). The fused op is PyTorch's private
+    ``torch.ops.mkldnn._linear_pointwise`` (what inductor's CPU freezing passes
+    emit), with weights prepacked for the row count; one call per member, since it
+    has no batched form. None where it is missing.
     """
     lp = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
     reorder = getattr(torch.ops.mkldnn, "_reorder_linear_weight", None)
@@ -383,23 +387,38 @@ def fused_layer_case(task_name: str, precision: str, members: int, rows_per_memb
     out = torch.empty(members, rows_per_member, hidden, dtype=dtype)
     packed = [reorder(w[m].t().contiguous(), rows_per_member) for m in range(members)]
     biases = [b[m, 0].contiguous() for m in range(members)]
+    padded = _aligned(hidden + 1)
+    x_folded = torch.zeros(members, rows_per_member, padded, dtype=dtype)
+    x_folded[..., :hidden] = x
+    x_folded[..., hidden] = 1.0
+    w_folded = torch.zeros(members, padded, padded, dtype=dtype)
+    w_folded[:, :hidden, :hidden] = w
+    w_folded[:, hidden, :hidden] = b[:, 0]
+    out_folded = torch.empty(members, rows_per_member, padded, dtype=dtype)
 
     def planner_layer():
-        return F.silu(torch.baddbmm(b, x, w, out=out), inplace=True)
+        if dtype == torch.float32:
+            h = torch.bmm(x, w, out=out)
+            h += b
+            return F.silu(h, inplace=True)
+        h = F.silu(torch.bmm(x_folded, w_folded, out=out_folded), inplace=True)
+        h[..., hidden] = 1.0
+        return h
 
     def fused_layer():
         return [lp(x[m], packed[m], biases[m], "swish", [], "") for m in range(members)]
 
     with torch.inference_mode():
         fused = torch.stack(fused_layer())
-        reference = planner_layer().clone()
+        reference = planner_layer()[..., :hidden].clone()
         max_diff = (fused.float() - reference.float()).abs().max().item()
         t_planner = statistics.median(time_call(planner_layer, reps, torch.device("cpu")))
         t_bmm = statistics.median(time_call(lambda: torch.bmm(x, w, out=out), reps, torch.device("cpu")))
         t_fused = statistics.median(time_call(fused_layer, reps, torch.device("cpu")))
     return {"task": task_name, "precision": precision, "members": members, "rows_per_member": rows_per_member,
-            "hidden": hidden, "planner_layer_s": t_planner, "bmm_s": t_bmm, "fused_s": t_fused,
-            "max_abs_diff": max_diff}
+            "hidden": hidden, "planner_layer": "bmm + bias + SiLU" if dtype == torch.float32 else
+            f"folded bmm {padded}x{padded} + SiLU", "planner_layer_s": t_planner, "bmm_s": t_bmm,
+            "fused_s": t_fused, "max_abs_diff": max_diff}
 
 
 def compile_case(task_name, precision, ensemble, x, reps, device, eager_s) -> dict:
@@ -468,9 +487,10 @@ def flops_table(rows: list[dict]) -> str:
 
 def fused_layer_table(rows: list[dict]) -> str:
     return benchlib.markdown_table(
-        ["task", "precision", "members x rows", "planner layer ms", "matmul alone ms", "fused linear+SiLU ms",
-         "fused vs planner", "max abs diff"],
-        [[r["task"], r["precision"], f"{r['members']} x {r['rows_per_member']}", benchlib.fmt_ms(r["planner_layer_s"]),
+        ["task", "precision", "members x rows", "planner's layer", "planner layer ms", "200x200 matmul alone ms",
+         "fused linear+SiLU ms", "fused vs planner", "max abs diff"],
+        [[r["task"], r["precision"], f"{r['members']} x {r['rows_per_member']}", r.get("planner_layer", "-"),
+          benchlib.fmt_ms(r["planner_layer_s"]),
           benchlib.fmt_ms(r["bmm_s"]), benchlib.fmt_ms(r["fused_s"]),
           benchlib.fmt_ratio(r["planner_layer_s"] / r["fused_s"]), f"{r['max_abs_diff']:.3g}"] for r in rows])
 
@@ -587,10 +607,11 @@ def main(argv=None) -> int:
                         "cost\n\n"
                         + flops_table(report["flops"]))
     if report["fused_layer"]:
-        sections.append("One hidden layer at the all-member forward's row chunk: as the planner runs it (baddbmm "
-                        "with the bias, then SiLU in place), its matmul alone, and oneDNN's linear with SiLU "
-                        "fused as a post-op (PyTorch's private `mkldnn._linear_pointwise`, prepacked weights, "
-                        "one call per member; reported only)\n\n" + fused_layer_table(report["fused_layer"]))
+        sections.append("One hidden layer at the all-member forward's row chunk: as the planner runs it (fp32: "
+                        "bmm, bias in place, SiLU in place; bf16: the folded copy's padded bmm with the bias "
+                        "inside, SiLU in place), its matmul alone, and oneDNN's linear with SiLU fused as a "
+                        "post-op (PyTorch's private `mkldnn._linear_pointwise`, prepacked weights, one call per "
+                        "member; reported only)\n\n" + fused_layer_table(report["fused_layer"]))
     if report["compile"]:
         sections.append("torch.compile of the planning forward (reported only; not used by the library)\n\n"
                         + compile_table(report["compile"]))

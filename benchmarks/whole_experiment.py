@@ -1,6 +1,8 @@
 """The thesis's whole cart-pole experiment, timed: agents x seeds x steps in one `mbexplore sweep`.
 
     .venv/bin/python benchmarks/whole_experiment.py --record            # icem + bf16, 3 agents x 3 seeds x 3,000
+    .venv/bin/python benchmarks/whole_experiment.py --keep /data/exp --workers 2 --record
+    .venv/bin/python benchmarks/whole_experiment.py --keep /data/exp --workers 2 --resume --record  # after a kill
     .venv/bin/python benchmarks/whole_experiment.py --preset thesis --override planner.precision=fp32
     .venv/bin/python benchmarks/whole_experiment.py --preset tiny --steps 300 --seeds 0 \\
         --agents pets,explore-random                                    # smoke
@@ -16,11 +18,20 @@ in the window before the mark, mean over seeds) next to the thesis's own runs.
 
 The default preset is the one we recommend for speed: ``icem`` (8.5x fewer
 model evaluations per step than the thesis's CEM) with bf16 planning.
+
+With ``--keep DIR`` the experiment can outlive its process: every 30 s the
+time spent so far is written to ``DIR/whole_experiment_segments.json``, and
+``--resume`` (same arguments) continues the sweep there, finished runs
+skipped, unfinished ones resumed from their checkpoints, and reports the sum
+of all segments' times (at most 30 s per interruption go unrecorded; the
+steps a killed run redoes after its last checkpoint are counted).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import shutil
 import subprocess
 import sys
@@ -35,6 +46,8 @@ from mbexplore.analysis.runs import discover_runs, group_runs
 from mbexplore.config import load_config
 
 TASK = "cartpole"
+SEGMENTS_FILE = "whole_experiment_segments.json"
+HEARTBEAT_S = 30.0
 THESIS_HOURS = 50.0  # issue 6: the thesis's code, this experiment, the 2-core development CPU
 TARGET_SPEEDUP = 20.0
 
@@ -51,6 +64,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--thesis-hours", type=float, default=THESIS_HOURS,
                    help=f"the thesis code's wall time for this experiment (default {THESIS_HOURS:g})")
     p.add_argument("--keep", metavar="DIR", help="run root to keep (must not exist yet); default a temporary one")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted experiment in --keep DIR, adding up the time of its segments")
     benchlib.add_record_args(p)
     args = p.parse_args(argv)
     if args.override is None:
@@ -104,21 +119,62 @@ def verdict(plain: list[dict]) -> str:
     return "\n".join(lines) if lines else "(no mark with both ours and the thesis's value)"
 
 
+def _write_segments(path: Path, segments: list[dict]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(segments, indent=1))
+    os.replace(tmp, path)
+
+
+def run_sweep_timed(cmd: list[str], segments_path: Path | None, earlier: list[dict]) -> tuple[int, float]:
+    """Run the sweep; (exit code, wall seconds of this segment plus the earlier ones).
+
+    With ``segments_path`` this segment's time so far is rewritten every
+    :data:`HEARTBEAT_S` seconds, so a kill of this script loses at most that.
+    """
+    segment = {"started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "seconds": 0.0, "complete": False}
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd)
+    while True:
+        try:
+            returncode = proc.wait(timeout=HEARTBEAT_S)
+            break
+        except subprocess.TimeoutExpired:
+            if segments_path is not None:
+                segment["seconds"] = time.perf_counter() - start
+                _write_segments(segments_path, [*earlier, segment])
+    segment["seconds"] = time.perf_counter() - start
+    segment["complete"] = returncode == 0
+    if segments_path is not None:
+        _write_segments(segments_path, [*earlier, segment])
+    return returncode, sum(s["seconds"] for s in earlier) + segment["seconds"]
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.keep and Path(args.keep).exists():
-        print(f"--keep {args.keep} exists already; the experiment needs a fresh run root", file=sys.stderr)
+    earlier: list[dict] = []
+    if args.resume:
+        if not args.keep or not (Path(args.keep) / SEGMENTS_FILE).exists():
+            print(f"--resume needs --keep DIR of an earlier run of this script ({SEGMENTS_FILE} in it)",
+                  file=sys.stderr)
+            return 2
+        earlier = json.loads((Path(args.keep) / SEGMENTS_FILE).read_text())
+    elif args.keep and Path(args.keep).exists():
+        print(f"--keep {args.keep} exists already; the experiment needs a fresh run root (or --resume)",
+              file=sys.stderr)
         return 2
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="mbexplore-experiment-")) / "runs"
+    segments_path = None
+    if args.keep:
+        root.mkdir(parents=True, exist_ok=True)
+        segments_path = root / SEGMENTS_FILE
     info = benchlib.machine_info()
     cmd = sweep_command(args, root)
     print(" ".join(cmd), file=sys.stderr)
-    start = time.perf_counter()
-    result = subprocess.run(cmd)
-    wall_s = time.perf_counter() - start
+    returncode, wall_s = run_sweep_timed(cmd, segments_path, earlier)
+    segments = len(earlier) + 1
     try:
-        if result.returncode != 0:
-            print(f"the sweep failed (exit {result.returncode}) after {wall_s:.0f} s", file=sys.stderr)
+        if returncode != 0:
+            print(f"the sweep failed (exit {returncode}) after {wall_s:.0f} s", file=sys.stderr)
             return 1
         table, plain = returns_table(root)
     finally:
@@ -131,14 +187,17 @@ def main(argv=None) -> int:
              and steps >= 3000)
     met = ("met" if speedup >= TARGET_SPEEDUP else "not met") if whole else "n/a: not the whole experiment"
     body = (f"The cart-pole experiment as one sweep: `{' '.join(cmd[3:])}`\n\n"
-            f"Wall time {wall_s:.0f} s ({wall_s / 3600:.2f} h); the thesis's code: about {args.thesis_hours:g} h, "
+            f"Wall time {wall_s:.0f} s ({wall_s / 3600:.2f} h"
+            + (f", the sum of {segments} segments: the sweep was interrupted and resumed" if segments > 1 else "")
+            + f"); the thesis's code: about {args.thesis_hours:g} h, "
             f"so {speedup:.1f}x (issue 6 target >= {TARGET_SPEEDUP:g}x: {met}).\n\n"
             "Returns at the thesis's marks (per seed the mean return of the episodes ending in the window before "
             "the mark, then mean ± std over seeds; the thesis's columns are its own runs):\n\n"
             + (table if plain else "(no run reached a thesis mark)") + "\n\n" + verdict(plain))
     print(body)
     benchlib.write_json(args.json, {"machine": info, "command": benchlib.command_line(), "sweep": cmd,
-                                    "wall_s": wall_s, "speedup": speedup, "returns": plain})
+                                    "wall_s": wall_s, "segments": segments, "speedup": speedup,
+                                    "returns": plain})
     if args.record:
         benchlib.append_results("whole_experiment (cart-pole)", info, body, smoke=not whole, path=args.results_md)
     return 0
