@@ -133,6 +133,8 @@ def run_sweep_timed(cmd: list[str], segments_path: Path | None, earlier: list[di
     """
     segment = {"started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "seconds": 0.0, "complete": False}
     start = time.perf_counter()
+    if segments_path is not None:
+        _write_segments(segments_path, [*earlier, segment])  # --resume finds it even after an early kill
     proc = subprocess.Popen(cmd)
     while True:
         try:
@@ -170,8 +172,12 @@ def main(argv=None) -> int:
     info = benchlib.machine_info()
     cmd = sweep_command(args, root)
     print(" ".join(cmd), file=sys.stderr)
-    returncode, wall_s = run_sweep_timed(cmd, segments_path, earlier)
-    segments = len(earlier) + 1
+    if earlier and earlier[-1]["complete"]:
+        # The sweep finished in an earlier segment: report it, run nothing.
+        returncode, wall_s, segments = 0, sum(s["seconds"] for s in earlier), len(earlier)
+    else:
+        returncode, wall_s = run_sweep_timed(cmd, segments_path, earlier)
+        segments = len(earlier) + 1
     try:
         if returncode != 0:
             print(f"the sweep failed (exit {returncode}) after {wall_s:.0f} s", file=sys.stderr)
@@ -188,7 +194,7 @@ def main(argv=None) -> int:
     met = ("met" if speedup >= TARGET_SPEEDUP else "not met") if whole else "n/a: not the whole experiment"
     body = (f"The cart-pole experiment as one sweep: `{' '.join(cmd[3:])}`\n\n"
             f"Wall time {wall_s:.0f} s ({wall_s / 3600:.2f} h"
-            + (f", the sum of {segments} segments: the sweep was interrupted and resumed" if segments > 1 else "")
+            + (f", the sum of {segments} segments: interrupted, then continued with --resume" if segments > 1 else "")
             + f"); the thesis's code: about {args.thesis_hours:g} h, "
             f"so {speedup:.1f}x (issue 6 target >= {TARGET_SPEEDUP:g}x: {met}).\n\n"
             "Returns at the thesis's marks (per seed the mean return of the episodes ending in the window before "
