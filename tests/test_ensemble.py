@@ -194,7 +194,7 @@ def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation):
     outputs to within bf16 rounding, for every activation and for a members subset."""
     import copy
 
-    from mbexplore.models.ensemble import FOLD_ALIGN, FoldedBiasEnsemble, ForwardWorkspace
+    from mbexplore.models.ensemble import FOLD_INPUT_ALIGN, FoldedBiasEnsemble, ForwardWorkspace
 
     ensemble = GaussianEnsemble(7, 3, ensemble_size=5, hidden_size=40, num_hidden_layers=3, activation=activation,
                                 generator=torch.Generator().manual_seed(2))
@@ -204,7 +204,8 @@ def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation):
     folded = FoldedBiasEnsemble(ensemble, torch.bfloat16)
     plain_bf16 = copy.deepcopy(ensemble).to(torch.bfloat16)
     # Widths: inputs + ones rounded up to the alignment; the head keeps its 2 x out outputs.
-    assert [tuple(w.shape[1:]) for w in folded.weights] == [(FOLD_ALIGN, 64), (64, 64), (64, 64), (64, 6)]
+    assert FOLD_INPUT_ALIGN == 8
+    assert [tuple(w.shape[1:]) for w in folded.weights] == [(8, 64), (64, 64), (64, 64), (64, 6)]
     gen = torch.Generator().manual_seed(3)
     workspace = ForwardWorkspace()
     for members in (None, torch.tensor([1, 3])):

@@ -209,8 +209,15 @@ chunk (5 x 3,145 rows) a 224 x 224 bmm took 1.14 ms, 200 x 200 1.40 ms, 201 x 20
 1.60 ms (medians of 15, one thread)."""
 
 
-def _aligned(width: int) -> int:
-    return -(-width // FOLD_ALIGN) * FOLD_ALIGN
+FOLD_INPUT_ALIGN = 8
+"""The first layer's input (a few features, the ones column) is rounded up to a multiple
+of this instead: its matmul is bound by writing the hidden layer, and the narrower
+the input, the cheaper it is to build. At the chunk above, 8 x 224 took 0.40-0.51 ms,
+32 x 224 0.56 ms, and building the input 0.07 against 0.15-0.28 ms."""
+
+
+def _aligned(width: int, align: int = FOLD_ALIGN) -> int:
+    return -(-width // align) * align
 
 
 class FoldedBiasEnsemble:
@@ -219,7 +226,7 @@ class FoldedBiasEnsemble:
 
     Each layer's input carries a column of ones after its real features, and the
     layer's weight a matching row holding the bias, zero-padded to widths that are
-    multiples of :data:`FOLD_ALIGN`; so a layer is one ``bmm`` and the activation,
+    multiples of :data:`FOLD_ALIGN` (the model input: :data:`FOLD_INPUT_ALIGN`); so a layer is one ``bmm`` and the activation,
     with no separate pass that writes the bias. A hidden layer's zero weight columns
     give zero outputs, which every activation of :data:`ACTIVATIONS` keeps at zero,
     and its ones column is written back after the activation. Measured per hidden
@@ -249,7 +256,8 @@ class FoldedBiasEnsemble:
                 weight, bias = layer.weight.detach(), layer.bias.detach()
                 outputs = weight.shape[-1]
                 is_head = i == len(layers) - 1
-                folded = torch.zeros(weight.shape[0], _aligned(width + 1), outputs if is_head else _aligned(outputs + 1),
+                rows = _aligned(width + 1, FOLD_INPUT_ALIGN if i == 0 else FOLD_ALIGN)
+                folded = torch.zeros(weight.shape[0], rows, outputs if is_head else _aligned(outputs + 1),
                                      dtype=weight.dtype, device=weight.device)
                 folded[:, :width, :outputs] = weight
                 folded[:, width, :outputs] = bias[:, 0]
@@ -281,9 +289,9 @@ class FoldedBiasEnsemble:
         """:meth:`forward` without the log-variance clamp (see :meth:`GaussianEnsemble.forward_unclamped`)."""
         weights = self.weights if members is None else [w[members] for w in self.weights]
         batch, rows = x.shape[0], x.shape[1]
-        h = torch.zeros(batch, rows, weights[0].shape[1], dtype=self.dtype, device=x.device)
-        h[..., : self.in_size] = x
-        h[..., self.in_size] = 1.0
+        # The features, then ones in every padding column: the weight rows past the
+        # bias row are zero, so only the first of them counts.
+        h = F.pad(x.to(self.dtype), (0, weights[0].shape[1] - self.in_size), value=1.0)
         buffers = workspace.pair(batch * rows * self.widest_layer, self.dtype, x.device) if workspace else None
         for i, (weight, ones) in enumerate(zip(weights[:-1], self.ones_columns)):
             out = None
