@@ -38,7 +38,6 @@ import torch
 import benchlib
 import planning_speed as ps
 from mbexplore.config import ConfigError, ExperimentConfig
-from mbexplore.runner.allocator import keep_freed_memory
 from mbexplore.tasks import Task
 
 PLAN_STEP = benchlib.BENCH_DIR / "mbrl_lib" / "plan_step.py"
@@ -194,10 +193,7 @@ def compare_task(task: Task, args, python: Path, ps_args: argparse.Namespace) ->
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    if not args.default_malloc:
-        keep_freed_memory()  # as `mbexplore train` does (src/mbexplore/runner/allocator.py)
+    ps.apply_process_settings(args)
     python = mbrl_python(args)
     if not python.exists():
         print(f"compare_mbrl_lib: no mbrl-lib venv at {python}; run: bash benchmarks/mbrl_lib/setup_venv.sh",

@@ -542,12 +542,17 @@ def is_smoke(args) -> bool:
     )
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
+def apply_process_settings(args) -> None:
+    """``--threads`` and, unless ``--default-malloc``, the malloc thresholds `mbexplore train` sets."""
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     if not args.default_malloc:
         keep_freed_memory()  # as `mbexplore train` does (src/mbexplore/runner/allocator.py)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    apply_process_settings(args)
     info = benchlib.machine_info()
     tasks, skipped = available_tasks([t for t in args.tasks.split(",") if t], args.preset)
     for name, why in skipped.items():
