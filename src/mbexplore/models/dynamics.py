@@ -74,8 +74,9 @@ class DynamicsModel(nn.Module):
         n_elites = ensemble.ensemble_size if num_elites is None else num_elites
         self.register_buffer("elites", torch.arange(n_elites))
         # Planning may run on a reduced-precision copy of the weights (bf16 on
-        # CPUs with AMX/AVX512-BF16 and on GPUs); states and returns stay fp32.
-        # The copy is not a submodule, so it is neither trained nor checkpointed.
+        # CPUs with AMX/AVX512-BF16 and on GPUs), with the biases folded into
+        # the matmuls (FoldedBiasEnsemble); states and returns stay fp32. The
+        # copy is not a submodule, so it is neither trained nor checkpointed.
         self.planning_dtype = torch.float32
         self._planning_copy: list[FoldedBiasEnsemble] = []
         self._planning_workspace = ForwardWorkspace()
