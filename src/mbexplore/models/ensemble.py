@@ -226,8 +226,9 @@ class FoldedBiasEnsemble:
 
     Each layer's input carries a column of ones after its real features, and the
     layer's weight a matching row holding the bias, zero-padded to widths that are
-    multiples of :data:`FOLD_ALIGN` (the model input: :data:`FOLD_INPUT_ALIGN`); so a layer is one ``bmm`` and the activation,
-    with no separate pass that writes the bias. A hidden layer's zero weight columns
+    multiples of :data:`FOLD_ALIGN` (the model input: :data:`FOLD_INPUT_ALIGN`); so
+    a layer is one ``bmm`` and the activation, with no separate pass that writes
+    the bias. A hidden layer's zero weight columns
     give zero outputs, which every activation of :data:`ACTIVATIONS` keeps at zero,
     and its ones column is written back after the activation. Measured per hidden
     layer at the cart-pole all-member chunk (5 x 3,145 rows, bf16, one thread):
