@@ -268,6 +268,12 @@ def test_progress_table_estimates_the_time_left_from_the_steps_it_saw(tmp_path):
     # 60 steps in 150 s: 2.5 s/step; 140 steps to its --until 300: 350 s.
     assert first.split()[-3:] == ["2.50", "6", "min"]
     assert table.lines()[2].split()[-2:] == ["-", "-"]  # queued
+    # Much later, 200 steps: the rate is over the last 15 minutes, from the last
+    # sample at least that old (160 at t = 1150), not from the first sighting.
+    now[0] = 2200.0
+    run.write_status("running", env_step=200, episodes=3)
+    table.poll()
+    assert table.lines()[1].split()[-3] == f"{(2200 - 1150) / (200 - 160):.2f}"
     table.finish(jobs[0], {"outcome": "resumed", "finished": False, "env_step": 300})
     assert table.lines()[1].split()[-2:] == ["-", "-"]  # paused: nothing left to estimate
 

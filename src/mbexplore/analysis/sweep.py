@@ -240,6 +240,11 @@ def _last_result(path: Path) -> tuple[int | None, float | None]:
     return None, None
 
 
+RATE_WINDOW_S = 900.0
+"""The progress table's seconds per step (and time left) are over about this much recent
+wall time, so a pause, the first model training or a slower phase fades out of them."""
+
+
 @dataclass
 class RunProgress:
     job: SweepJob
@@ -247,13 +252,29 @@ class RunProgress:
     env_step: int = 0
     last_return: float | None = None
     error: str | None = None
-    first_seen: tuple[float, int] | None = None  # (time, env_step) when this sweep first saw it running
+    # (time, env_step) when this sweep first saw the run running, then at each step
+    # count it saw; only the samples the rate can still use are kept.
+    samples: list[tuple[float, int]] = field(default_factory=list)
 
-    def seconds_per_step(self, now: float) -> float | None:
-        """Wall seconds per env step since this sweep first saw the run running (planning and training)."""
-        if self.first_seen is None or self.env_step <= self.first_seen[1]:
+    def record(self, now: float, step: int) -> None:
+        if not self.samples or step > self.samples[-1][1]:
+            self.samples.append((now, step))
+
+    def seconds_per_step(self, now: float, window: float = RATE_WINDOW_S) -> float | None:
+        """Wall seconds per env step over about the last ``window`` seconds (planning and training).
+
+        Measured from the last sample at least ``window`` old (the first one while the
+        run is younger), up to ``now``: a run that stops advancing gets slower.
+        """
+        if not self.samples:
             return None
-        return (now - self.first_seen[0]) / (self.env_step - self.first_seen[1])
+        older = [i for i, (t, _) in enumerate(self.samples) if t <= now - window]
+        anchor = older[-1] if older else 0
+        del self.samples[:anchor]  # nothing before the anchor is needed again
+        t0, step0 = self.samples[0]
+        if self.env_step <= step0:
+            return None
+        return (now - t0) / (self.env_step - step0)
 
     @property
     def target_step(self) -> int:
@@ -306,8 +327,7 @@ class ProgressTable:
                 touched = False
             if touched:
                 row.state = "running"
-                if row.first_seen is None:
-                    row.first_seen = (self.clock(), step)
+                row.record(self.clock(), step)
 
     def finish(self, job: SweepJob, outcome: dict | None, error: BaseException | None = None) -> None:
         row = self.rows[job.run_dir]
