@@ -106,18 +106,20 @@ class DynamicsModel(nn.Module):
         self.weights_changed()
         return result
 
+    @property
+    def _planning_ensemble(self) -> GaussianEnsemble | FoldedBiasEnsemble:
+        """What planning runs: the reduced-precision copy, or the fp32 ensemble itself."""
+        return self._planning_copy[0] if self._planning_copy else self.ensemble
+
     def _plan_forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The ensemble forward used in planning, in ``planning_dtype``; outputs in fp32."""
-        if not self._planning_copy:
-            return self.ensemble(x, members, workspace=self._planning_workspace)
-        mean, logvar = self._planning_copy[0](x, members, workspace=self._planning_workspace)
+        mean, logvar = self._planning_ensemble(x, members, workspace=self._planning_workspace)
         return mean.float(), logvar.float()
 
     def _plan_forward_unclamped(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """All members on ``x`` (B, N, in) in ``planning_dtype``: mean in fp32, the raw
         log-variance still in ``planning_dtype`` and unclamped (see :meth:`_planning_logvar`)."""
-        ensemble = self._planning_copy[0] if self._planning_copy else self.ensemble
-        mean, raw_logvar = ensemble.forward_unclamped(x, workspace=self._planning_workspace)
+        mean, raw_logvar = self._planning_ensemble.forward_unclamped(x, workspace=self._planning_workspace)
         return mean.float(), raw_logvar
 
     def _planning_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
@@ -126,8 +128,7 @@ class DynamicsModel(nn.Module):
         Elementwise, in the same dtype as :meth:`_plan_forward` applies it, so the
         selected rows get the values the full forward would have given them.
         """
-        ensemble = self._planning_copy[0] if self._planning_copy else self.ensemble
-        return ensemble.clamp_logvar(raw_logvar).float()
+        return self._planning_ensemble.clamp_logvar(raw_logvar).float()
 
     @property
     def ensemble_size(self) -> int:

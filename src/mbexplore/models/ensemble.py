@@ -24,6 +24,15 @@ _INPLACE = {
 }
 
 
+def soft_clamp_logvar(raw_logvar: torch.Tensor, min_logvar: torch.Tensor, max_logvar: torch.Tensor) -> torch.Tensor:
+    """PETS A.1's soft clamp of a log-variance between two bounds, elementwise.
+
+    Smooth, so gradients still flow near the bounds.
+    """
+    logvar = max_logvar - F.softplus(max_logvar - raw_logvar)
+    return min_logvar + F.softplus(logvar - min_logvar)
+
+
 class ForwardWorkspace:
     """Two reusable flat buffers for the hidden activations of inference forwards.
 
@@ -142,12 +151,8 @@ class GaussianEnsemble(nn.Module):
         return out[..., : self.out_size], out[..., self.out_size :]
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
-        """Soft clamp (PETS A.1) between the log-variance bounds, elementwise: (..., out) -> (..., out).
-
-        Smooth, so gradients still flow near the bounds.
-        """
-        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
-        return self.min_logvar + F.softplus(logvar - self.min_logvar)
+        """Soft clamp (PETS A.1) between the log-variance bounds, elementwise: (..., out) -> (..., out)."""
+        return soft_clamp_logvar(raw_logvar, self.min_logvar, self.max_logvar)
 
     def _inference_forward(
         self, x: torch.Tensor, members: torch.Tensor | None, workspace: ForwardWorkspace | None = None
@@ -247,7 +252,6 @@ class FoldedBiasEnsemble:
     def __init__(self, ensemble: GaussianEnsemble, dtype: torch.dtype):
         self.in_size, self.out_size, self.ensemble_size = ensemble.in_size, ensemble.out_size, ensemble.ensemble_size
         self.dtype = dtype
-        self.activation = ensemble.activation
         layers = [*ensemble.hidden, ensemble.head]
         self.weights: list[torch.Tensor] = []  # (B, K, M) per layer
         self.ones_columns: list[int] = []  # where each hidden layer's output keeps its ones
@@ -268,7 +272,7 @@ class FoldedBiasEnsemble:
                 width = outputs
             self.min_logvar = ensemble.min_logvar.detach().to(dtype)
             self.max_logvar = ensemble.max_logvar.detach().to(dtype)
-        self._activate = _INPLACE.get(type(self.activation), self.activation)
+        self._activate = _INPLACE.get(type(ensemble.activation), ensemble.activation)
 
     @property
     def widest_layer(self) -> int:
@@ -306,5 +310,4 @@ class FoldedBiasEnsemble:
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
         """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`, with the bounds in ``dtype``."""
-        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
-        return self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return soft_clamp_logvar(raw_logvar, self.min_logvar, self.max_logvar)
