@@ -226,3 +226,93 @@ def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation):
         plain_error = (ref_mean.float() - exact_mean).abs().mean()
         assert folded_error <= 1.5 * plain_error + 1e-6, (folded_error, plain_error)
         assert torch.all(logvar.float() <= ensemble.max_logvar + 1e-2) and torch.all(logvar.float() >= ensemble.min_logvar - 1e-2)
+
+
+def test_thread_balanced_blocks_fills_the_threads_with_equal_blocks():
+    """Row blocks are chosen so members x blocks spreads over the threads, only in equal
+    blocks of enough rows, and not at all when the members already spread evenly."""
+    from mbexplore.models.ensemble import MIN_BLOCK_ROWS, thread_balanced_blocks
+
+    assert thread_balanced_blocks(5, 1400, threads=1) == 1
+    assert thread_balanced_blocks(5, 1400, threads=2) == 2  # 10 matrices, 5 per thread
+    assert thread_balanced_blocks(4, 1400, threads=2) == 1  # 4 members already even
+    assert thread_balanced_blocks(5, 1401, threads=2) == 1  # no equal blocks
+    assert thread_balanced_blocks(5, 2 * MIN_BLOCK_ROWS - 2, threads=2) == 1  # blocks too small
+    assert thread_balanced_blocks(3, 3 * MIN_BLOCK_ROWS, threads=2) == 2
+
+    def busy(batch, blocks, threads):
+        return batch * blocks / (math.ceil(batch * blocks / threads) * threads)
+
+    for batch, rows, threads in [(5, 1400, 16), (5, 800, 8), (7, 960, 6), (5, 1536, 4)]:
+        chosen = thread_balanced_blocks(batch, rows, threads=threads)
+        assert rows % chosen == 0 and rows // chosen >= MIN_BLOCK_ROWS
+        admissible = [s for s in range(1, threads + 1) if rows % s == 0 and rows // s >= MIN_BLOCK_ROWS]
+        assert busy(batch, chosen, threads) == max(busy(batch, s, threads) for s in admissible)
+    assert thread_balanced_blocks(5, 1400, threads=16) == 14  # 70 matrices on 16 threads: 88% busy
+
+
+@pytest.fixture
+def torch_threads():
+    """Restores torch's thread count after a test that changes it."""
+    before = torch.get_num_threads()
+    yield torch.set_num_threads
+    torch.set_num_threads(before)
+
+
+def test_row_blocks_for_the_threads_change_no_number(torch_threads):
+    """The inference forward split into row blocks for 2 or 3 threads gives the one-thread
+    (unsplit) outputs bit for bit: the fp32 ensemble and its folded bf16 copy, all members
+    and a subset, in inference mode and under no_grad."""
+    from mbexplore.models.ensemble import FoldedBiasEnsemble, ForwardWorkspace
+
+    ensemble = GaussianEnsemble(6, 4, ensemble_size=5, hidden_size=64, num_hidden_layers=3,
+                                generator=torch.Generator().manual_seed(4))
+    folded = FoldedBiasEnsemble(ensemble, torch.bfloat16)
+    x = torch.randn(5, 768, 6, generator=torch.Generator().manual_seed(5))
+    subset = torch.tensor([0, 1, 3])
+
+    def outputs():
+        results = []
+        for model in (ensemble, folded):
+            with torch.inference_mode():
+                results += model(x, workspace=ForwardWorkspace()) + model(x[:3], subset)
+            with torch.no_grad():
+                results += model(x)
+        return results
+
+    torch_threads(1)
+    unsplit = outputs()
+    for threads in (2, 3):
+        torch_threads(threads)
+        for a, b in zip(unsplit, outputs()):
+            assert torch.equal(a, b)
+
+
+def test_repeated_weights_follow_training_and_loading(torch_threads):
+    """The weights repeated for row blocks are rebuilt after an optimizer step and a load,
+    so a split forward always computes the current weights."""
+    torch_threads(2)
+    ensemble = GaussianEnsemble(3, 2, ensemble_size=5, hidden_size=16, num_hidden_layers=2,
+                                generator=torch.Generator().manual_seed(6))
+    x = torch.randn(5, 256, 3, generator=torch.Generator().manual_seed(7))
+    target = torch.randn(5, 256, 2, generator=torch.Generator().manual_seed(8))
+    before = ensemble.state_dict()
+    before = {k: v.clone() for k, v in before.items()}
+
+    def split_and_plain():
+        with torch.inference_mode():
+            split = ensemble(x)[0]
+        plain = torch.stack([_manual_forward(ensemble, x[m], m)[0] for m in range(5)]).detach()
+        return split, plain
+
+    first, plain = split_and_plain()
+    torch.testing.assert_close(first, plain, rtol=1e-5, atol=1e-6)
+    optimizer = torch.optim.SGD(ensemble.parameters(), lr=0.5)
+    ensemble.gaussian_nll(x, target).backward()
+    optimizer.step()
+    trained, plain = split_and_plain()
+    assert not torch.allclose(trained, first)
+    torch.testing.assert_close(trained, plain, rtol=1e-5, atol=1e-6)
+    ensemble.load_state_dict(before)
+    loaded, _ = split_and_plain()
+    assert torch.equal(loaded, first)

@@ -270,9 +270,10 @@ def test_chunked_all_member_forward_matches_one_piece(monkeypatch):
     from mbexplore.models import dynamics
 
     model = _model(seed=5)
-    # 300 rows of 5 members x 16 fp32 units per chunk, so the test stays small.
-    monkeypatch.setattr(dynamics, "PLANNING_CHUNK_BYTES", 300 * 5 * 16 * 4)
-    assert model.planning_chunk_rows() == 300
+    # 330 rows of 5 members x 16 fp32 units per chunk, so the test stays small; rounded
+    # down to a multiple of 64 rows (equal row blocks for the threads).
+    monkeypatch.setattr(dynamics, "PLANNING_CHUNK_BYTES", 330 * 5 * 16 * 4)
+    assert model.planning_chunk_rows() == 320
     n = 2 * model.planning_chunk_rows() + 17
     gen = torch.Generator().manual_seed(0)
     obs, action = torch.randn(n, 2, generator=gen), torch.rand(n, 1, generator=gen) * 2 - 1

@@ -34,7 +34,7 @@ PROPAGATIONS = ("random_model", "fixed_model", "expectation")
 # next layer read it. Measured at the cart-pole preset (5 members x 7,000
 # rows x 200 units): fp32 in one piece 69.6 ms, in 1,536-row chunks 50.2 ms;
 # bf16 in one piece 26.0 ms, in 3,500-row chunks 18.8 ms (both ~6-7 MB; the
-# budget gives 1,572 and 3,145 rows). CPUs only: a GPU runs one piece.
+# budget gives 1,536 and 3,136 rows). CPUs only: a GPU runs one piece.
 PLANNING_CHUNK_BYTES = 6 * 2**20
 
 
@@ -190,8 +190,11 @@ class DynamicsModel(nn.Module):
         return torch.cat([m for m, _ in parts], dim=1), torch.cat([v for _, v in parts], dim=1)
 
     def planning_chunk_rows(self) -> int:
-        """Rows per all-member planning forward: :data:`PLANNING_CHUNK_BYTES` of hidden activations."""
-        return max(256, PLANNING_CHUNK_BYTES // (self.ensemble_size * self._widest_layer * self.planning_dtype.itemsize))
+        """Rows per all-member planning forward: :data:`PLANNING_CHUNK_BYTES` of hidden activations,
+        rounded down to a multiple of 64 so the rows split into equal blocks for the threads
+        (:func:`~mbexplore.models.ensemble.thread_balanced_blocks`)."""
+        rows = PLANNING_CHUNK_BYTES // (self.ensemble_size * self._widest_layer * self.planning_dtype.itemsize)
+        return max(256, rows // 64 * 64)
 
     def draw_assignment(self, num_particles: int, generator: torch.Generator) -> torch.Tensor:
         """A balanced random dealing of ``num_particles`` particles to the elites (padded perm).

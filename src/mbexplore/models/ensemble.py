@@ -33,6 +33,47 @@ def soft_clamp_logvar(raw_logvar: torch.Tensor, min_logvar: torch.Tensor, max_lo
     return min_logvar + F.softplus(logvar - min_logvar)
 
 
+MIN_BLOCK_ROWS = 64
+"""Smallest row block :func:`thread_balanced_blocks` cuts a member's rows into."""
+
+
+def thread_balanced_blocks(batch: int, rows: int, threads: int | None = None) -> int:
+    """Row blocks per member that keep every CPU thread busy in a batched matmul.
+
+    torch's CPU ``bmm`` gives each thread whole matrices of the batch, so the 5
+    members of the thesis's ensemble on 2 threads leave one thread idle for a
+    fifth of every layer. Cutting each member's ``rows`` into ``s`` equal blocks,
+    with the member's weights repeated ``s`` times, makes the batch ``batch * s``
+    matrices: ``s = 2`` gives 10 matrices, 5 per thread. Measured on the 2-core
+    development CPU, fp32, 2 threads, 200 x 200 weights (medians of 30):
+    5 x 1,400 rows 3.08 ms, as 10 x 700 rows 2.60 ms; 5 x 800 rows 1.78 vs 1.47 ms;
+    the results equal to the bit (each output row is the same dot products).
+
+    Returns the ``s`` in ``1..threads`` that divides ``rows`` into blocks of at
+    least :data:`MIN_BLOCK_ROWS` with the least idle thread time (the smallest
+    such ``s`` on ties); 1 when ``batch`` already spreads evenly or nothing does
+    better.
+    """
+    threads = torch.get_num_threads() if threads is None else threads
+    if threads <= 1 or batch % threads == 0:
+        return 1
+
+    def busy_share(blocks: int) -> float:
+        matrices = batch * blocks
+        return matrices / (math.ceil(matrices / threads) * threads)
+
+    best = 1
+    for blocks in range(2, threads + 1):
+        if rows % blocks == 0 and rows // blocks >= MIN_BLOCK_ROWS and busy_share(blocks) > busy_share(best) + 1e-9:
+            best = blocks
+    return best
+
+
+def _repeat_members(tensor: torch.Tensor, blocks: int) -> torch.Tensor:
+    """(B, ...) -> (B * blocks, ...), each member's slice ``blocks`` times in a row."""
+    return tensor.repeat_interleave(blocks, dim=0) if blocks > 1 else tensor
+
+
 class ForwardWorkspace:
     """Two reusable flat buffers for the hidden activations of inference forwards.
 
@@ -117,6 +158,8 @@ class GaussianEnsemble(nn.Module):
         self.head = EnsembleLinear(ensemble_size, hidden_size, 2 * out_size, generator)
         self.min_logvar = nn.Parameter(torch.full((1, out_size), float(min_logvar)), requires_grad=learn_logvar_bounds)
         self.max_logvar = nn.Parameter(torch.full((1, out_size), float(max_logvar)), requires_grad=learn_logvar_bounds)
+        # (key, per-layer weights repeated for row blocks): see _inference_weights.
+        self._repeated_weights: tuple[tuple, list[tuple[torch.Tensor, torch.Tensor]]] | None = None
 
     @property
     def learn_logvar_bounds(self) -> bool:
@@ -171,25 +214,51 @@ class GaussianEnsemble(nn.Module):
         # bf16 21.5 -> 18.8 ms, fp32 52.4 vs 54.8 ms.
         fuse_bias = x.dtype != torch.float32
         batch, rows = x.shape[0], x.shape[1]
+        # Each member's rows in `blocks` row blocks, so the matmuls keep every
+        # CPU thread busy (thread_balanced_blocks); the same rows, the same values.
+        blocks = thread_balanced_blocks(batch, rows) if x.device.type == "cpu" else 1
+        *hidden, head = self._inference_weights(members, blocks)
+        matrices, block_rows = batch * blocks, rows // blocks
         buffers = None
         if workspace is not None:
-            widest = max(layer.weight.shape[-1] for layer in self.hidden)
+            widest = max(weight.shape[-1] for weight, _ in hidden)
             buffers = workspace.pair(batch * rows * widest, x.dtype, x.device)
-        h = x
-        for i, layer in enumerate(self.hidden):
-            weight, bias = (layer.weight, layer.bias) if members is None else (layer.weight[members], layer.bias[members])
+        h = x if blocks == 1 else x.reshape(matrices, block_rows, x.shape[-1])
+        for i, (weight, bias) in enumerate(hidden):
             out = None
             if buffers is not None:
                 width = weight.shape[-1]
-                out = buffers[i % 2][: batch * rows * width].view(batch, rows, width)
+                out = buffers[i % 2][: batch * rows * width].view(matrices, block_rows, width)
             if fuse_bias:
                 h = torch.baddbmm(bias, h, weight, out=out)
             else:
                 h = torch.bmm(h, weight, out=out)
                 h += bias
             h = self.activation(h) if isinstance(self.activation, nn.ELU) else _INPLACE[type(self.activation)](h)
-        weight, bias = (self.head.weight, self.head.bias) if members is None else (self.head.weight[members], self.head.bias[members])
-        return torch.baddbmm(bias, h, weight)
+        out = torch.baddbmm(head[1], h, head[0])
+        return out if blocks == 1 else out.view(batch, rows, out.shape[-1])
+
+    def _inference_weights(self, members: torch.Tensor | None, blocks: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each layer's (weight, bias) for an inference forward over ``members`` in ``blocks``
+        row blocks per member: (B' * blocks, in, out) and (B' * blocks, 1, out).
+
+        All members in blocks reuse one repeated copy until a weight changes
+        (training steps and loads bump the tensors' versions).
+        """
+        layers = [*self.hidden, self.head]
+        if members is not None:
+            index = _repeat_members(members, blocks)
+            return [(layer.weight[index], layer.bias[index]) for layer in layers]
+        if blocks == 1:
+            return [(layer.weight, layer.bias) for layer in layers]
+        key = (blocks, tuple((p.data_ptr(), p._version) for layer in layers for p in (layer.weight, layer.bias)))
+        if self._repeated_weights is None or self._repeated_weights[0] != key:
+            # Normal tensors even inside the planner's inference mode, so a
+            # forward under plain no_grad may use them later.
+            with torch.inference_mode(False), torch.no_grad():
+                repeated = [(_repeat_members(layer.weight, blocks), _repeat_members(layer.bias, blocks)) for layer in layers]
+            self._repeated_weights = (key, repeated)
+        return self._repeated_weights[1]
 
     def gaussian_nll(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Gaussian negative log-likelihood (thesis eq. 2.5), summed over members.
@@ -273,6 +342,7 @@ class FoldedBiasEnsemble:
             self.min_logvar = ensemble.min_logvar.detach().to(dtype)
             self.max_logvar = ensemble.max_logvar.detach().to(dtype)
         self._activate = _INPLACE.get(type(ensemble.activation), ensemble.activation)
+        self._repeated_weights: dict[int, list[torch.Tensor]] = {1: self.weights}
 
     @property
     def widest_layer(self) -> int:
@@ -292,21 +362,38 @@ class FoldedBiasEnsemble:
         self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`forward` without the log-variance clamp (see :meth:`GaussianEnsemble.forward_unclamped`)."""
-        weights = self.weights if members is None else [w[members] for w in self.weights]
         batch, rows = x.shape[0], x.shape[1]
+        blocks = thread_balanced_blocks(batch, rows) if x.device.type == "cpu" else 1
+        weights = self._blocked_weights(members, blocks)
+        matrices, block_rows = batch * blocks, rows // blocks
         # The features, then ones in every padding column: the weight rows past the
         # bias row are zero, so only the first of them counts.
         h = F.pad(x.to(self.dtype), (0, weights[0].shape[1] - self.in_size), value=1.0)
+        if blocks > 1:
+            h = h.view(matrices, block_rows, h.shape[-1])
         buffers = workspace.pair(batch * rows * self.widest_layer, self.dtype, x.device) if workspace else None
         for i, (weight, ones) in enumerate(zip(weights[:-1], self.ones_columns)):
             out = None
             if buffers is not None:
                 width = weight.shape[-1]
-                out = buffers[i % 2][: batch * rows * width].view(batch, rows, width)
+                out = buffers[i % 2][: batch * rows * width].view(matrices, block_rows, width)
             h = self._activate(torch.bmm(h, weight, out=out))
             h[..., ones] = 1.0
         out = torch.bmm(h, weights[-1])
+        if blocks > 1:
+            out = out.view(batch, rows, out.shape[-1])
         return out[..., : self.out_size], out[..., self.out_size :]
+
+    def _blocked_weights(self, members: torch.Tensor | None, blocks: int) -> list[torch.Tensor]:
+        """The folded weights for ``members`` in ``blocks`` row blocks per member
+        (see :func:`thread_balanced_blocks`): (B' * blocks, K, M) per layer."""
+        if members is not None:
+            index = _repeat_members(members, blocks)
+            return [w[index] for w in self.weights]
+        if blocks not in self._repeated_weights:
+            with torch.inference_mode(False):  # usable outside inference mode too
+                self._repeated_weights[blocks] = [_repeat_members(w, blocks) for w in self.weights]
+        return self._repeated_weights[blocks]
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
         """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`, with the bounds in ``dtype``."""
