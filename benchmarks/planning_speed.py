@@ -21,8 +21,9 @@ random actions in the real environment:
    100k transition buffer of random data (one ``EnsembleTrainer.fit`` with
    ``num_epochs=1``, after one untimed fit on 1k transitions; the fit's whole
    wall time is reported, input statistics, bootstrap and scoring included);
-3. achieved FLOP/s of ``GaussianEnsemble.forward`` under
-   ``torch.inference_mode`` at the planner's shapes, against ``torch.mm`` (and
+3. achieved FLOP/s of the planner's forward (``DynamicsModel._plan_forward`` /
+   ``predict_all_members``; in bf16 the ``FoldedBiasEnsemble`` copy, its padding
+   not counted as FLOPs) under ``torch.inference_mode`` at the planner's shapes, against ``torch.mm`` (and
    ``torch.bmm``) of the same dtype and the same rows x hidden x hidden size,
    measured right after on the same machine: the share of the practical peak.
    FLOPs of one forward = 2 * rows * (in*h + (L-1)*h*h + h*2*out);

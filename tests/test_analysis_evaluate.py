@@ -214,10 +214,17 @@ def test_uncertainty_scores_every_checkpoint_on_one_shared_dataset(trained_run, 
     assert data_file.stat().st_mtime_ns == first_mtime
 
 
-def test_uncertainty_bad_input(tmp_path, capsys):
-    assert main(["uncertainty", str(tmp_path / "none")]) == 2
+@pytest.mark.parametrize("extra, fragment", [
+    ([], "is not a run directory"),
+    (["--data-seed", "-1"], "--data-seed must be >= 0 (got -1)"),
+    (["--trajectories", "0"], "--trajectories must be >= 1 (got 0)"),
+    (["--d-unc-of", "elsewhere", "--trajectories", "5"], "use one or the other"),
+])
+def test_uncertainty_bad_input(tmp_path, capsys, extra, fragment):
+    assert main(["uncertainty", str(tmp_path / "none"), *extra]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "is not a run directory" in err[0]
+    assert len(err) == 1 and fragment in err[0]
+    assert not (tmp_path / "none").exists()
 
 
 @pytest.fixture(scope="module")
@@ -231,6 +238,21 @@ def explore_run(trained_run):
                      "planner.population_size=30", "planner.num_particles=5")
     assert result.returncode == 0, result.stderr
     return run
+
+
+def test_extending_a_resumed_exploration_run_extends_its_d_unc_interval_cap(explore_run, tmp_path):
+    """A resume with a larger --steps loads the saved D_unc schedule but caps its adaptive
+    interval at the new num_steps / 10, not the old one."""
+    import shutil
+
+    from mbexplore.runner.api import resume_run
+
+    copy = tmp_path / "run"
+    shutil.copytree(explore_run, copy)
+    assert resume_run(copy).sampling.num_steps == 260
+    run = resume_run(copy, num_steps=5000)
+    assert run.env_step == 260 and run.sampling.num_steps == 5000
+    assert run.sampling.last_collection_step is not None
 
 
 @pytest.mark.slow

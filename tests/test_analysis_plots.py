@@ -167,3 +167,12 @@ def test_plot_rejects_an_unknown_axis(run_root, tmp_path, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "invalid choice: 'wall'" in err[0] and "train" in err[0]
+
+
+def test_plot_commands_default_smoothing_is_the_librarys():
+    """The CLI states its default without importing matplotlib; it must be plots.DEFAULT_SMOOTHING."""
+    from mbexplore.analysis.plots import DEFAULT_SMOOTHING
+    from mbexplore.cli import build_parser
+
+    args = build_parser().parse_args(["plot", "root", "--out", "figs"])
+    assert args.smooth == DEFAULT_SMOOTHING

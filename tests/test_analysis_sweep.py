@@ -199,6 +199,7 @@ def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, mo
     ("args", "fragment"),
     [
         (["--tasks", "cartpol", "--agents", "pets", "--seeds", "0"], "unknown task 'cartpol' (allowed: cartpole"),
+        (["--tasks", "halfcheetah:velocity_4", "--agents", "pets", "--seeds", "0"], "train on a reward variant with"),
         (["--tasks", "cartpole", "--agents", "ppo", "--seeds", "0"], "unknown agent 'ppo' (allowed: pets"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "x"], "invalid seed 'x'"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "planner.horizn=3"], "unknown key 'planner.horizn'"),

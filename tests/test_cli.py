@@ -76,6 +76,25 @@ def test_train_writes_the_run_directory_and_refuses_to_overwrite(cli, tmp_path):
     replaced = cli("train", "cartpole", "--seed", "1", "--steps", "210", *TINY, "--overwrite", cwd=tmp_path)
     assert replaced.returncode == 0, replaced.stderr
     assert "num_steps: 210" in (run / "config.yaml").read_text()
+    for log in ("results.csv", "model_train.csv", "uncertainty.csv"):
+        assert b"\r" not in (run / log).read_bytes(), log  # one line ending throughout
+
+
+def test_overwrite_never_deletes_what_is_not_a_run(cli, tmp_path):
+    """--overwrite replaces run directories only: a folder of other files, or a file, is refused
+    with one line and left as it was."""
+    folder = tmp_path / "notes"
+    folder.mkdir()
+    (folder / "thesis.tex").write_text("keep me")
+    refused = cli("train", "cartpole", *TINY, "--out", str(folder), "--overwrite", cwd=tmp_path)
+    assert refused.returncode == 2 and "holds files that are not a run" in refused.stderr
+    assert "Traceback" not in refused.stderr and len(refused.stderr.strip().splitlines()) == 1
+    assert (folder / "thesis.tex").read_text() == "keep me"
+    a_file = tmp_path / "results.txt"
+    a_file.write_text("keep me too")
+    refused = cli("train", "cartpole", *TINY, "--out", str(a_file), cwd=tmp_path)
+    assert refused.returncode == 2 and "is a file, not a directory" in refused.stderr
+    assert a_file.read_text() == "keep me too"
 
 
 def test_end_of_run_summary_counts_training_steps_and_every_interaction(cli, tmp_path):
@@ -91,3 +110,16 @@ def test_end_of_run_summary_counts_training_steps_and_every_interaction(cli, tmp
     assert collected > 0
     assert (f"260 training steps (200 of them the random trial) and {260 + collected} environment interactions "
             f"in all ({collected} collecting D_unc)") in result.stdout
+
+
+def test_overrides_may_stand_before_the_task(capsys):
+    """`mbexplore config planner.horizon=20 cartpole` reads cartpole as the task; a second task
+    is one error line naming it."""
+    from mbexplore.cli import main
+
+    assert main(["config", "planner.horizon=20", "cartpole"]) == 0
+    shown = capsys.readouterr().out
+    assert "task: cartpole" in shown and "horizon: 20" in shown
+    assert main(["config", "cartpole", "halfcheetah"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'halfcheetah'" in err[0]

@@ -46,6 +46,16 @@ def test_thesis_mujoco_presets_carry_the_spec_table_for_every_agent(task, agent)
     assert (d.ensemble_size, d.num_elites, d.propagation, p.num_particles) == (5, 5, "random_model", 20)
 
 
+@pytest.mark.parametrize("agent", ["explore-random", "explore-policy"])
+@pytest.mark.parametrize("task", ["halfcheetah", "walker2d", "reacher"])
+def test_task_preset_settings_override_the_agent_preset(task, agent):
+    """The agent preset holds the agent's defaults; what a task preset sets wins (the tiny
+    MuJoCo presets collect one D_unc trajectory, not the agent default's three)."""
+    assert load_config(task, agent, preset="tiny", known_tasks=KNOWN).exploration.num_uncertainty_trajectories == 1
+    thesis = load_config(task, agent, known_tasks=KNOWN).exploration
+    assert (thesis.num_uncertainty_trajectories, thesis.uncertainty_map, thesis.adaptive_uncertainty_freq) == (3, "log1p", True)
+
+
 def test_overrides_are_typed_and_grouped():
     cfg = load_config("cartpole", overrides=["planner.horizon=20", "dynamics.ensemble_size=7", "dynamics.num_elites=3",
                                                "model_training.bootstrap=false", "train.freq_train_model=10"])

@@ -39,6 +39,25 @@ def test_planning_on_cuda_matches_cpu_shapes_and_bounds():
 
 
 @cuda
+def test_bf16_planning_copy_follows_the_model_to_the_gpu():
+    """A model set to bf16 planning on the CPU and then moved plans on the GPU with its weights."""
+    from mbexplore.models.dynamics import DynamicsModel
+
+    config = load_config("cartpole", preset="tiny")
+    task = get_task("cartpole", 200)
+    model = build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(0))
+    assert isinstance(model, DynamicsModel)
+    model.set_planning_dtype(torch.bfloat16)
+    model.to("cuda")
+    obs, action = torch.zeros(8, 4, device="cuda"), torch.zeros(8, 1, device="cuda")
+    with torch.inference_mode():
+        mean, _ = model.predict_all_members(obs, action, planning=True)
+        exact, _ = model.predict_all_members(obs, action)
+    assert mean.device.type == "cuda"
+    torch.testing.assert_close(mean, exact, atol=0.05, rtol=0.05)
+
+
+@cuda
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_tiny_cartpole_run_on_cuda(cli, tmp_path, precision):
     out = tmp_path / "run"

@@ -59,3 +59,22 @@ def test_bf16_cartpole_run_solves_the_task(cli, tmp_path):
     with open(out / "results.csv") as f:
         returns = [float(r["episode_reward"]) for r in csv.DictReader(f) if int(r["env_step"]) > 200]
     assert max(returns) == 200.0, returns
+
+
+def test_bf16_planning_copy_is_rebuilt_when_the_model_is_moved_or_cast():
+    """The reduced-precision copy is no submodule: `.to(...)` rebuilds it from the weights the
+    model holds then (on a GPU this is what moves it along; see test_cuda)."""
+    from mbexplore.runner.build import build_model
+    from mbexplore.tasks import get_task
+
+    config = load_config("cartpole", preset="tiny")
+    model = build_model(config, get_task("cartpole", 200), torch.device("cpu"), torch.Generator().manual_seed(0))
+    model.set_planning_dtype(torch.bfloat16)
+    before = model._planning_ensemble
+    with torch.no_grad():
+        model.ensemble.head.bias.add_(1.0)  # a change the copy has not seen
+    model.to("cpu")
+    after = model._planning_ensemble
+    assert after is not before and after.weights[-1].device.type == "cpu"
+    bias_row = model.ensemble.head.weight.shape[1]  # the head's bias rides in the row after its inputs
+    torch.testing.assert_close(after.weights[-1][:, bias_row].float(), model.ensemble.head.bias[:, 0].bfloat16().float())

@@ -77,9 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _split_items(items: list[str]) -> tuple[str | None, list[str]]:
-    if items and "=" not in items[0]:
-        return items[0], items[1:]
-    return None, items
+    """TASK (the first item that is not key=value) and the rest, in their order: the overrides
+    may stand before or after it (a second non-override item is left to the override parser,
+    which names it as an error)."""
+    for i, item in enumerate(items):
+        if "=" not in item:
+            return item, items[:i] + items[i + 1 :]
+    return None, list(items)
 
 
 def _config_from_args(args, task: str, overrides: list[str]) -> ExperimentConfig:
@@ -113,6 +117,18 @@ def cmd_train(args) -> int:
         if args.resume is not False:
             if overrides:
                 return _fail("overrides cannot be combined with --resume: a resumed run keeps its config.yaml")
+            # A resumed run keeps its config.yaml: options that would shape a new run
+            # are refused rather than silently ignored.
+            ignored = [name for name, given in [
+                ("TASK", isinstance(args.resume, str) and task is not None),
+                ("--agent", isinstance(args.resume, str) and args.agent != "pets"),
+                ("--seed", isinstance(args.resume, str) and args.seed != 0),
+                ("--preset", args.preset != "thesis"), ("--config", args.config_file is not None),
+                ("--device", args.device is not None), ("--overwrite", args.overwrite),
+            ] if given]
+            if ignored:
+                return _fail(f"{', '.join(ignored)} cannot be combined with --resume: a resumed run keeps its "
+                             "config.yaml (allowed with it: --steps, --until, --threads, --quiet)")
             if isinstance(args.resume, str):
                 path = Path(args.resume)
             elif task is not None:
@@ -123,6 +139,9 @@ def cmd_train(args) -> int:
             if directory.is_finished() and (args.steps is None):
                 print(f"{path}: run already finished ({directory.status().get('env_step')} steps); nothing to do")
                 return 0
+            reached = directory.status().get("env_step")
+            if args.until is not None and isinstance(reached, int) and args.until <= reached:
+                return _fail(f"--until {args.until} is not past the step the run has reached ({reached})")
             run = resume_run(path, num_steps=args.steps)
             if not args.quiet:
                 print(f"resuming {path} at env step {run.env_step}")

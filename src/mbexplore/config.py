@@ -264,10 +264,12 @@ def load_config(
     per_agent = task_layer.pop("per_agent", {}) or {}
     agent_file = PRESET_ROOT / "agents" / f"{agent}.yaml"
     agent_layer = _load_yaml(agent_file.read_text(), f"agent preset {agent}") if agent_file.is_file() else {}
+    # The agent's own defaults first, so a task preset's settings (e.g. a tiny
+    # preset's single D_unc trajectory) override them.
     layers: list[dict[str, Any]] = [
         {"task": task, "agent": agent, "preset": preset},
-        task_layer,
         agent_layer,
+        task_layer,
         per_agent.get(agent, {}) or {},
     ]
     if config_file is not None:

@@ -47,7 +47,7 @@ def register(subparsers) -> None:
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (with config.yaml and checkpoints/)")
     parser.add_argument("--checkpoint", default="final", metavar="STEP|final",
                         help="which checkpoints/model_<STEP>.pt to plan with (default final: the last one)")
-    parser.add_argument("--out", metavar="FILE.mp4", help="output file (default RUN_DIR/videos/model_<STEP>.mp4)")
+    parser.add_argument("--out", metavar="FILE.mp4", help="output file (default RUN_DIR/videos/model_<STEP, 8 digits>[_<VARIANT>].mp4)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes to play, one after the other (default 1)")
     parser.add_argument("--variant", default=None, help="plan on a reward variant of the task, e.g. velocity_4")
     parser.add_argument("--seed", type=int, default=0, help="seeds the environment and the planner (default 0)")
@@ -164,7 +164,7 @@ def make_video(
     device = resolve_device("auto")
     streams = np.random.SeedSequence(seed).spawn(2)
     model = build_model(config, task, device, seeded_generator(streams[0], torch.device("cpu")))
-    saved = torch.load(checkpoint_path, map_location=device, weights_only=False)
+    saved = torch.load(checkpoint_path, map_location=device, weights_only=True)
     model.load_state_dict(saved["model"])
     model.eval()
     low = np.asarray(env.action_space.low, dtype=np.float32)

@@ -100,6 +100,11 @@ def cmd_uncertainty(args) -> int:
             raise AnalysisError(f"unexpected override '{overrides[0]}' (uncertainty takes run directories only)")
         if args.trajectories is not None and args.trajectories < 1:
             raise AnalysisError(f"--trajectories must be >= 1 (got {args.trajectories})")
+        if args.data_seed is not None and args.data_seed < 0:
+            raise AnalysisError(f"--data-seed must be >= 0 (got {args.data_seed})")
+        if args.d_unc_of and (args.trajectories is not None or args.data_seed is not None):
+            raise AnalysisError("--trajectories and --data-seed shape a random-policy dataset; "
+                                "--d-unc-of scores on the D_unc of a run instead (use one or the other)")
         _set_threads(args)
         runs = _load_runs(paths)
         source = _load_runs([args.d_unc_of])[0] if args.d_unc_of else None
@@ -316,7 +321,7 @@ def register(subparsers) -> None:
 
     report = subparsers.add_parser(
         "report", help="one self-contained HTML report of a run root",
-        description="Figures, returns at the thesis's marks (mean ± std, IQM with a bootstrap 95%% CI), "
+        description="Figures, returns at the thesis's marks (mean ± std, IQM with a bootstrap 95% CI), "
                     "run configurations and the command, in one HTML file.")
     report.add_argument("root", metavar="RUN_ROOT")
     report.add_argument("--out", required=True, metavar="FILE")

@@ -38,7 +38,6 @@ from mbexplore.analysis.runs import DEFAULT_VARIANT, RunRecord, group_runs
 from mbexplore.config import AGENTS, EXPLORATION_AGENTS
 from mbexplore.runner.run_dir import atomic_write_bytes
 
-X_AXES = ("train", "total")
 X_LABELS = {
     "train": "training environment steps",
     "total": "all environment steps (training + D_unc)",

@@ -178,7 +178,9 @@ def plan_sweep(
         raise AnalysisError(f"--until must be >= 1 (got {until})")
     for task in tasks:
         if task not in TASKS:
-            raise AnalysisError(f"unknown task '{task}' (allowed: {', '.join(TASKS)})")
+            hint = ("; a sweep runs the tasks themselves: train on a reward variant with `mbexplore train`, "
+                    "or evaluate a sweep's runs on it with `mbexplore evaluate --task`") if ":" in task else ""
+            raise AnalysisError(f"unknown task '{task}' (allowed: {', '.join(TASKS)}){hint}")
     for agent in agents:
         if agent not in AGENTS:
             raise AnalysisError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
@@ -372,10 +374,10 @@ class ProgressTable:
             # every `quiet_interval` seconds while runs only advance.
             states = tuple(r.state for r in self.rows.values())
             steps = tuple(r.env_step for r in self.rows.values())
-            due = time.time() - self._last_print >= self.quiet_interval and steps != self._last_steps
+            due = self.clock() - self._last_print >= self.quiet_interval and steps != self._last_steps
             if force or states != self._last_key or due:
                 self.stream.write("\n".join(lines) + "\n\n")
-                self._last_key, self._last_steps, self._last_print = states, steps, time.time()
+                self._last_key, self._last_steps, self._last_print = states, steps, self.clock()
         self.stream.flush()
 
     @property

@@ -101,6 +101,13 @@ class DynamicsModel(nn.Module):
             with torch.no_grad():
                 self._planning_copy.append(FoldedBiasEnsemble(self.ensemble, self.planning_dtype))
 
+    def _apply(self, fn, recurse: bool = True):
+        # .to(device), .cuda(), .double(), ... move or cast the ensemble; the planning
+        # copy is no submodule, so it is rebuilt from the moved weights.
+        result = super()._apply(fn, recurse)
+        self.weights_changed()
+        return result
+
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         result = super().load_state_dict(state_dict, strict=strict, assign=assign)
         self.weights_changed()

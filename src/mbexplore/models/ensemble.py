@@ -207,11 +207,12 @@ class GaussianEnsemble(nn.Module):
         the activation saves two full passes over memory per layer (measured
         1.4x on fp32 and 1.7x on bf16 at the cart-pole planner's shapes).
         """
-        # fp32: a plain bmm and an in-place bias add; reduced precision: baddbmm,
-        # which oneDNN runs with the bias as its C input (bf16 elementwise
-        # passes are the expensive part there). Measured at the cart-pole
-        # all-member shape (5 x 3,500 x 200), medians of interleaved rounds:
-        # bf16 21.5 -> 18.8 ms, fp32 52.4 vs 54.8 ms.
+        # fp32: a plain bmm and an in-place bias add; an ensemble cast to bf16 /
+        # fp16 itself: baddbmm, which oneDNN runs with the bias as its C input
+        # (bf16 elementwise passes are the expensive part there). Measured at
+        # the cart-pole all-member shape (5 x 3,500 x 200), medians of
+        # interleaved rounds: bf16 21.5 -> 18.8 ms, fp32 52.4 vs 54.8 ms.
+        # (Reduced-precision planning runs FoldedBiasEnsemble, not this path.)
         fuse_bias = x.dtype != torch.float32
         batch, rows = x.shape[0], x.shape[1]
         # Each member's rows in `blocks` row blocks, so the matmuls keep every
@@ -278,8 +279,8 @@ class GaussianEnsemble(nn.Module):
 
 FOLD_ALIGN = 32
 """Widths of the folded planning layers are rounded up to a multiple of this. The AMX
-bf16 matmul of this CPU is fastest on multiples of 32: at the cart-pole all-member
-chunk (5 x 3,145 rows) a 224 x 224 bmm took 1.14 ms, 200 x 200 1.40 ms, 201 x 201
+bf16 matmul of this CPU is fastest on multiples of 32: at a cart-pole all-member
+chunk of 5 x 3,145 rows a 224 x 224 bmm took 1.14 ms, 200 x 200 1.40 ms, 201 x 201
 1.60 ms (medians of 15, one thread)."""
 
 
@@ -305,7 +306,7 @@ class FoldedBiasEnsemble:
     the bias. A hidden layer's zero weight columns
     give zero outputs, which every activation of :data:`ACTIVATIONS` keeps at zero,
     and its ones column is written back after the activation. Measured per hidden
-    layer at the cart-pole all-member chunk (5 x 3,145 rows, bf16, one thread):
+    layer at a cart-pole all-member chunk of 5 x 3,145 rows (bf16, one thread):
     baddbmm + SiLU 3.78 ms, folded bmm + SiLU + ones 3.37 ms.
 
     The weights and biases are the ensemble's, cast to ``dtype`` as a plain copy

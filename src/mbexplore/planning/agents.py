@@ -8,7 +8,6 @@ import numpy as np
 import torch
 
 from mbexplore.planning.cem import CEMOptimizer
-from mbexplore.planning.icem import ICEMOptimizer
 from mbexplore.planning.trajectory_sampling import TrajectorySampler
 
 

@@ -24,13 +24,16 @@ def start_run(
 ) -> TrainingRun:
     """A new run in ``run_dir``. An existing run there is replaced only with ``overwrite``."""
     directory = RunDirectory(run_dir)
+    if directory.path.exists() and not directory.path.is_dir():
+        raise RunDirectoryError(f"{directory.path} is a file, not a directory; choose another --out")
     status = directory.status()["status"]
-    occupied = status in ("running", "finished") or (
-        directory.path.is_dir() and any(directory.path.iterdir())
-    )
-    if occupied and not overwrite:
+    is_run = status in ("running", "finished") or directory.config_path.is_file()
+    if not is_run and directory.path.is_dir() and any(directory.path.iterdir()):
+        # --overwrite deletes a run directory, never a folder of other files.
+        raise RunDirectoryError(f"{directory.path} holds files that are not a run; choose another --out")
+    if is_run and not overwrite:
         hint = "--resume to continue it, " if status == "running" else ""
-        what = {"finished": "a finished run", "running": "an unfinished run"}.get(status, "files")
+        what = "a finished run" if status == "finished" else "an unfinished run"
         raise RunDirectoryError(
             f"{directory.path} already holds {what}; use {hint}--overwrite to replace it, or another --out"
         )

@@ -60,7 +60,7 @@ class TrainingRun:
 
     Args:
         config: the run's configuration.
-        run_dir: where its files go (must exist; see :func:`prepare_run_dir`).
+        run_dir: where its files go (must exist; :func:`mbexplore.runner.api.start_run` prepares it).
         task: the task object; built from ``config.task`` when None (a user's own
             task is passed here, see the README's Python API).
     """
@@ -416,6 +416,9 @@ class TrainingRun:
             self.objective.epsilon = state["epsilon"]
             self.epsilon_schedule.load_state_dict(state["schedule"])
             self.sampling.load_state_dict(state["sampling"])
+            # A resume may extend the run (--steps): the adaptive interval's cap
+            # (num_steps / 10) follows the new length from the next collection on.
+            self.sampling.num_steps = self.config.train.num_steps
             self.unc_env = self.task.load_env_state(self.unc_env, state["unc_env"])
             self.unc_rng.bit_generator.state = state["unc_rng"]
             if self.config.agent == "explore-policy":

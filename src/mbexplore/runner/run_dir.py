@@ -98,7 +98,7 @@ class CsvLog:
         if missing:
             raise KeyError(f"row for {self.path.name} lacks {sorted(missing)}")
         line = io.StringIO()
-        csv.writer(line).writerow([_format(row[c]) for c in self.columns])
+        csv.writer(line, lineterminator="\n").writerow([_format(row[c]) for c in self.columns])
         with open(self.path, "a", newline="") as handle:
             handle.write(line.getvalue())
             handle.flush()
@@ -118,7 +118,7 @@ class CsvLog:
         """Keep the header and the first ``num_rows`` complete rows (atomically)."""
         rows = self.rows()[:num_rows]
         out = io.StringIO()
-        writer = csv.writer(out)
+        writer = csv.writer(out, lineterminator="\n")  # as ensure() and append() write lines
         writer.writerow(self.columns)
         for row in rows:
             writer.writerow([row[c] for c in self.columns])

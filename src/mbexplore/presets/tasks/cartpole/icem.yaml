@@ -1,7 +1,7 @@
 # Cart-pole with iCEM (Pinneri et al. 2020) instead of the thesis's CEM: the
 # thesis's model and training settings, a planner that evaluates
 # 80 + 64 + 51 sequences (+ kept elites and the mean) per step instead of
-# 5 x 350 = 1750: about 7x fewer model evaluations.
+# 5 x 350 = 1750: with the kept elites and the mean, 8.5x fewer model evaluations.
 train:
   num_steps: 3000
   trial_length: 200

@@ -1,5 +1,6 @@
 # A reduced-cost cart-pole preset for tests and laptops: a smaller ensemble
-# and planner (about 60x fewer model evaluations per step than `thesis`),
+# and planner (60 x 5 x 15 x 3 = 13,500 model evaluations per step, 39x fewer than
+# `thesis`'s 525,000, each through a network of about 1/13 of the FLOPs),
 # which still learns to balance within a few hundred steps.
 train:
   num_steps: 600
