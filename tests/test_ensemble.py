@@ -316,3 +316,13 @@ def test_repeated_weights_follow_training_and_loading(torch_threads):
     ensemble.load_state_dict(before)
     loaded, _ = split_and_plain()
     assert torch.equal(loaded, first)
+    # A fused optimizer updates the weights without bumping their versions: clearing the
+    # cache (DynamicsModel.weights_changed does after every training) is what refreshes it.
+    fused = torch.optim.Adam(ensemble.parameters(), lr=0.1, fused=True)
+    ensemble.zero_grad()
+    ensemble.gaussian_nll(x, target).backward()
+    fused.step()
+    ensemble.clear_inference_cache()
+    refreshed, plain = split_and_plain()
+    assert not torch.allclose(refreshed, first)
+    torch.testing.assert_close(refreshed, plain, rtol=1e-5, atol=1e-6)

@@ -95,7 +95,9 @@ class DynamicsModel(nn.Module):
         self.weights_changed()
 
     def weights_changed(self) -> None:
-        """Refresh the reduced-precision planning copy; called after every training and load."""
+        """Refresh the reduced-precision planning copy (and the ensemble's cached weights for
+        row blocks); called after every training and load."""
+        self.ensemble.clear_inference_cache()
         self._planning_copy.clear()
         if self.planning_dtype != torch.float32:
             with torch.no_grad():

@@ -243,8 +243,11 @@ class GaussianEnsemble(nn.Module):
         """Each layer's (weight, bias) for an inference forward over ``members`` in ``blocks``
         row blocks per member: (B' * blocks, in, out) and (B' * blocks, 1, out).
 
-        All members in blocks reuse one repeated copy until a weight changes
-        (training steps and loads bump the tensors' versions).
+        All members in blocks reuse one repeated copy until a weight changes:
+        in-place updates (optimizer steps, loads) bump the tensors' version
+        counters, which the copy is keyed on. PyTorch's fused optimizers
+        (``Adam(fused=True)``) do not bump them; after training with one, call
+        :meth:`clear_inference_cache` (``DynamicsModel.weights_changed`` does).
         """
         layers = [*self.hidden, self.head]
         if members is not None:
@@ -260,6 +263,10 @@ class GaussianEnsemble(nn.Module):
                 repeated = [(_repeat_members(layer.weight, blocks), _repeat_members(layer.bias, blocks)) for layer in layers]
             self._repeated_weights = (key, repeated)
         return self._repeated_weights[1]
+
+    def clear_inference_cache(self) -> None:
+        """Drop the weights repeated for row blocks; the next split forward repeats them anew."""
+        self._repeated_weights = None
 
     def gaussian_nll(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Gaussian negative log-likelihood (thesis eq. 2.5), summed over members.
