@@ -98,15 +98,19 @@ def test_report_is_self_contained_with_figures_configs_and_command(report):
     assert not re.search(r"""(src|href)=["'](https?:|//)""", text)  # nothing loaded from elsewhere
     assert text.count("<details>") == 7 and "preset: tiny" in text and "agent: explore-random" in text
     command = re.search(r'<pre class="command">(.*?)</pre>', text).group(1)
-    assert command.startswith("mbexplore report ") and command.endswith("report.html --x train")
+    assert command.startswith("mbexplore report ") and command.endswith("report.html --x train --smooth 2")
 
 
 def test_report_without_reference(tmp_path):
     root = make_run_root(tmp_path / "runs", evaluation=False)
     out = tmp_path / "r.html"
-    assert main(["report", str(root), "--out", str(out), "--no-reference", "--x", "total", "--quiet"]) == 0
+    assert main(["report", str(root), "--out", str(out), "--no-reference", "--x", "total", "--smooth", "0",
+                 "--quiet"]) == 0
     text = out.read_text()
     assert "thesis: " not in text and text.count("<img") == 3
+    assert "--x total --no-reference --smooth 0</pre>" in text
+    assert main(["report", str(root), "--out", str(tmp_path / "bad.html"), "--smooth", "-1"]) == 2
+    assert not (tmp_path / "bad.html").exists()
 
 
 def test_packaged_thesis_logs_reproduce_the_reference_readme_table():

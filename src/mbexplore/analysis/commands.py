@@ -186,8 +186,7 @@ def cmd_plot(args) -> int:
         if out.exists() and not out.is_dir():
             raise AnalysisError(f"--out {out} is a file; give a folder for the figures")
         reference = _reference(args)
-        if args.smooth < 0:
-            raise AnalysisError(f"--smooth must be >= 0 (got {args.smooth})")
+        _check_smooth(args)
         runs = discover_runs(args.root)
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
@@ -201,6 +200,16 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def _add_smooth_option(parser) -> None:
+    parser.add_argument("--smooth", type=float, default=2.0, metavar="SIGMA",
+                        help="Gaussian smoothing of the training curves, in grid points of 1%% of the x range (default 2; 0 = none)")
+
+
+def _check_smooth(args) -> None:
+    if args.smooth < 0:
+        raise AnalysisError(f"--smooth must be >= 0 (got {args.smooth})")
+
+
 def _report_command(args) -> str:
     """The command that makes this report again, from the parsed arguments (however it was called)."""
     words = ["mbexplore", "report", str(args.root), "--out", str(args.out), "--x", args.x]
@@ -208,6 +217,7 @@ def _report_command(args) -> str:
         words.append("--no-reference")
     elif args.reference_dir:
         words += ["--reference-dir", str(args.reference_dir)]
+    words += ["--smooth", f"{args.smooth:g}"]
     return shlex.join(words)
 
 
@@ -221,11 +231,13 @@ def cmd_report(args) -> int:
         if out.is_dir():
             raise AnalysisError(f"--out {out} is a folder; give a file name such as report.html")
         reference = _reference(args)
+        _check_smooth(args)
         runs = discover_runs(args.root)
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     command = _report_command(args)
-    report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference)
+    report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference,
+                          smoothing=args.smooth)
     write_report(report, out)
     _say(args, f"wrote {out} ({len(report.figures)} figures, {len(runs)} runs)")
     return 0
@@ -314,8 +326,7 @@ def register(subparsers) -> None:
     plot.add_argument("root", metavar="RUN_ROOT")
     plot.add_argument("--out", required=True, metavar="DIR")
     _add_reference_options(plot)
-    plot.add_argument("--smooth", type=float, default=2.0,
-                      help="Gaussian smoothing of the training curves, in grid points of 1%% of the x range (default 2; 0 = none)")
+    _add_smooth_option(plot)
     plot.add_argument("--quiet", action="store_true")
     plot.set_defaults(handler=cmd_plot)
 
@@ -326,5 +337,6 @@ def register(subparsers) -> None:
     report.add_argument("root", metavar="RUN_ROOT")
     report.add_argument("--out", required=True, metavar="FILE")
     _add_reference_options(report)
+    _add_smooth_option(report)
     report.add_argument("--quiet", action="store_true")
     report.set_defaults(handler=cmd_report)

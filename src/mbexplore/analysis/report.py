@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import trim_mean
 
-from mbexplore.analysis.plots import X_LABELS, PlotResult, agent_order, make_figures
+from mbexplore.analysis.plots import DEFAULT_SMOOTHING, X_LABELS, PlotResult, agent_order, make_figures
 from mbexplore.analysis.reference import THESIS_SETTINGS, ReferenceRuns, thesis_task
 from mbexplore.analysis.runs import RunRecord, group_runs
 from mbexplore.runner.run_dir import atomic_write_text
@@ -264,9 +264,10 @@ def build_report(
     command: str,
     x_axis: str = "train",
     reference: ReferenceRuns | None = None,
+    smoothing: float = DEFAULT_SMOOTHING,
 ) -> Report:
-    """The report's HTML and the numbers in it."""
-    figures = make_figures(runs, x_axis, reference)
+    """The report's HTML and the numbers in it (``smoothing``: as :func:`make_figures`)."""
+    figures = make_figures(runs, x_axis, reference, smoothing=smoothing)
     tables = []
     parts = [
         "<!DOCTYPE html><html><head><meta charset=\"utf-8\">",
