@@ -10,6 +10,7 @@ bounds (PETS appendix A.1).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -54,7 +55,12 @@ def thread_balanced_blocks(batch: int, rows: int, threads: int | None = None) ->
     such ``s`` on ties); 1 when ``batch`` already spreads evenly or nothing does
     better.
     """
-    threads = torch.get_num_threads() if threads is None else threads
+    return _best_blocks(batch, rows, torch.get_num_threads() if threads is None else threads)
+
+
+@functools.lru_cache(maxsize=256)
+def _best_blocks(batch: int, rows: int, threads: int) -> int:
+    """:func:`thread_balanced_blocks`, memoized: planning asks it ~75 times per step for a few shapes."""
     if threads <= 1 or batch % threads == 0:
         return 1
 
@@ -72,6 +78,41 @@ def thread_balanced_blocks(batch: int, rows: int, threads: int | None = None) ->
 def _repeat_members(tensor: torch.Tensor, blocks: int) -> torch.Tensor:
     """(B, ...) -> (B * blocks, ...), each member's slice ``blocks`` times in a row."""
     return tensor.repeat_interleave(blocks, dim=0) if blocks > 1 else tensor
+
+
+class MemberBlockWeights:
+    """Per-layer member stacks (B, ...) as the row-blocked forward needs them:
+    (B' * blocks, ...) for a members subset (B' = len(members)) or all members.
+
+    The all-member repeats are kept per ``blocks`` until :meth:`get` is called with
+    another ``version`` (a caller whose tensors change passes their version
+    counters) or :meth:`clear`; a subset is gathered anew each call, as it was
+    before row blocks.
+    """
+
+    def __init__(self) -> None:
+        self._version: object = None
+        self._repeated: dict[int, list[torch.Tensor]] = {}
+
+    def get(self, tensors: list[torch.Tensor], members: torch.Tensor | None, blocks: int,
+            version: object = None) -> list[torch.Tensor]:
+        if members is not None:
+            index = _repeat_members(members, blocks)
+            return [t[index] for t in tensors]
+        if blocks == 1:
+            return tensors
+        if version != self._version:
+            self._repeated.clear()
+            self._version = version
+        if blocks not in self._repeated:
+            # Normal tensors even inside the planner's inference mode, so a forward
+            # under plain no_grad may use them later.
+            with torch.inference_mode(False), torch.no_grad():
+                self._repeated[blocks] = [_repeat_members(t, blocks) for t in tensors]
+        return self._repeated[blocks]
+
+    def clear(self) -> None:
+        self._repeated.clear()
 
 
 class ForwardWorkspace:
@@ -158,8 +199,7 @@ class GaussianEnsemble(nn.Module):
         self.head = EnsembleLinear(ensemble_size, hidden_size, 2 * out_size, generator)
         self.min_logvar = nn.Parameter(torch.full((1, out_size), float(min_logvar)), requires_grad=learn_logvar_bounds)
         self.max_logvar = nn.Parameter(torch.full((1, out_size), float(max_logvar)), requires_grad=learn_logvar_bounds)
-        # (key, per-layer weights repeated for row blocks): see _inference_weights.
-        self._repeated_weights: tuple[tuple, list[tuple[torch.Tensor, torch.Tensor]]] | None = None
+        self._block_weights = MemberBlockWeights()  # see _inference_weights
 
     @property
     def learn_logvar_bounds(self) -> bool:
@@ -249,24 +289,14 @@ class GaussianEnsemble(nn.Module):
         (``Adam(fused=True)``) do not bump them; after training with one, call
         :meth:`clear_inference_cache` (``DynamicsModel.weights_changed`` does).
         """
-        layers = [*self.hidden, self.head]
-        if members is not None:
-            index = _repeat_members(members, blocks)
-            return [(layer.weight[index], layer.bias[index]) for layer in layers]
-        if blocks == 1:
-            return [(layer.weight, layer.bias) for layer in layers]
-        key = (blocks, tuple((p.data_ptr(), p._version) for layer in layers for p in (layer.weight, layer.bias)))
-        if self._repeated_weights is None or self._repeated_weights[0] != key:
-            # Normal tensors even inside the planner's inference mode, so a
-            # forward under plain no_grad may use them later.
-            with torch.inference_mode(False), torch.no_grad():
-                repeated = [(_repeat_members(layer.weight, blocks), _repeat_members(layer.bias, blocks)) for layer in layers]
-            self._repeated_weights = (key, repeated)
-        return self._repeated_weights[1]
+        tensors = [p for layer in (*self.hidden, self.head) for p in (layer.weight, layer.bias)]
+        version = tuple((p.data_ptr(), p._version) for p in tensors) if members is None and blocks > 1 else None
+        flat = self._block_weights.get(tensors, members, blocks, version)
+        return list(zip(flat[0::2], flat[1::2]))
 
     def clear_inference_cache(self) -> None:
         """Drop the weights repeated for row blocks; the next split forward repeats them anew."""
-        self._repeated_weights = None
+        self._block_weights.clear()
 
     def gaussian_nll(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Gaussian negative log-likelihood (thesis eq. 2.5), summed over members.
@@ -350,7 +380,7 @@ class FoldedBiasEnsemble:
             self.min_logvar = ensemble.min_logvar.detach().to(dtype)
             self.max_logvar = ensemble.max_logvar.detach().to(dtype)
         self._activate = _INPLACE.get(type(ensemble.activation), ensemble.activation)
-        self._repeated_weights: dict[int, list[torch.Tensor]] = {1: self.weights}
+        self._block_weights = MemberBlockWeights()  # the weights never change: no version
 
     @property
     def widest_layer(self) -> int:
@@ -372,7 +402,7 @@ class FoldedBiasEnsemble:
         """:meth:`forward` without the log-variance clamp (see :meth:`GaussianEnsemble.forward_unclamped`)."""
         batch, rows = x.shape[0], x.shape[1]
         blocks = thread_balanced_blocks(batch, rows) if x.device.type == "cpu" else 1
-        weights = self._blocked_weights(members, blocks)
+        weights = self._block_weights.get(self.weights, members, blocks)
         matrices, block_rows = batch * blocks, rows // blocks
         # The features, then ones in every padding column: the weight rows past the
         # bias row are zero, so only the first of them counts.
@@ -391,17 +421,6 @@ class FoldedBiasEnsemble:
         if blocks > 1:
             out = out.view(batch, rows, out.shape[-1])
         return out[..., : self.out_size], out[..., self.out_size :]
-
-    def _blocked_weights(self, members: torch.Tensor | None, blocks: int) -> list[torch.Tensor]:
-        """The folded weights for ``members`` in ``blocks`` row blocks per member
-        (see :func:`thread_balanced_blocks`): (B' * blocks, K, M) per layer."""
-        if members is not None:
-            index = _repeat_members(members, blocks)
-            return [w[index] for w in self.weights]
-        if blocks not in self._repeated_weights:
-            with torch.inference_mode(False):  # usable outside inference mode too
-                self._repeated_weights[blocks] = [_repeat_members(w, blocks) for w in self.weights]
-        return self._repeated_weights[blocks]
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
         """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`, with the bounds in ``dtype``."""
