@@ -6,6 +6,7 @@ import io
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -350,3 +351,40 @@ def test_ray_backend_without_an_address_starts_and_stops_a_private_loopback_inst
     assert result.returncode == 0, result.stderr
     assert "(ray (private instance on 127.0.0.1))" in result.stdout and "1 finished" in result.stdout
     assert status(out / "cartpole" / "pets" / "seed_0")["status"] == "finished"
+
+
+@pytest.mark.slow
+def test_sigterm_stops_a_local_sweep_and_its_runs_and_the_sweep_continues_later(tmp_path):
+    """SIGTERM to the sweep's own process (``kill PID``, a scheduler's stop) ends its worker
+    processes too; before, they trained on unsupervised beside any sweep started next."""
+    from mbexplore.runner.run_dir import RunDirectory
+
+    out = tmp_path / "sweep"
+    run = out / "cartpole" / "pets" / "seed_0"
+    args = ["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(out), "--workers", "1",
+            "--refresh", "0.2", "--preset", "tiny", "--steps", "3000", *FAST]
+    proc = subprocess.Popen([sys.executable, "-m", "mbexplore", "sweep", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONHASHSEED="0"))
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if status(run).get("env_step", 0) >= 250:  # resume states saved at 200 and 250
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGTERM)  # to the sweep process alone, not its process group
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "interrupted; run the same sweep command again to continue" in stderr
+    RunDirectory(run).lock().release()  # no worker holds the run any more
+    stopped_at = status(run)["env_step"]
+    logs = (run / "results.csv").read_bytes(), (run / "model_train.csv").read_bytes()
+    time.sleep(1.0)
+    assert (status(run)["env_step"], (run / "results.csv").read_bytes(),
+            (run / "model_train.csv").read_bytes()) == (stopped_at, *logs)
+
+    again = run_cli("sweep", *args, "--until", str(stopped_at + 50))
+    assert again.returncode == 0, again.stderr
+    assert status(run) == {"status": "running", "env_step": stopped_at + 50, "episodes": status(run)["episodes"]}

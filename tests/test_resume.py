@@ -104,3 +104,65 @@ def test_until_below_one_is_refused(cli, tmp_path):
     assert result.returncode == 2
     assert result.stderr.strip() == "mbexplore: error: --until must be >= 1 (got 0)"
     assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------------------------ one process per run directory
+
+TINY_OVERRIDES = ["train.num_steps=210", "planner.population_size=20", "planner.num_iterations=1",
+                  "planner.horizon=5", "model_training.num_epochs=5", "device=cpu"]
+
+
+def _tiny_config(seed: int = 0):
+    from mbexplore.config import load_config
+
+    return load_config("cartpole", "pets", preset="tiny", overrides=[f"seed={seed}", *TINY_OVERRIDES])
+
+
+def test_a_run_directory_lock_has_one_holder_and_is_given_back(tmp_path):
+    from mbexplore.runner.run_dir import RunDirectory, RunDirectoryInUse
+
+    directory = RunDirectory(tmp_path / "run")
+    first = directory.lock()
+    assert first.held and directory.lock_path.read_text().strip() == str(os.getpid())
+    with pytest.raises(RunDirectoryInUse, match=rf"is being trained by another process \(pid {os.getpid()}\)"):
+        directory.lock()  # flock: a second open of the file conflicts, also within one process
+    first.release()
+    assert not first.held
+    directory.lock().release()  # free again
+
+
+@pytest.mark.slow
+def test_a_run_being_trained_is_neither_resumed_nor_replaced_by_another_process(cli, tmp_path):
+    from mbexplore.runner.api import resume_run, start_run
+    from mbexplore.runner.run_dir import RunDirectoryInUse
+
+    run_dir = tmp_path / "run"
+    paused = start_run(_tiny_config(), run_dir)
+    assert paused.lock.held  # from start_run on
+    paused.run(progress=False, until=200)
+    assert paused.lock is None  # given back when run() returns
+    logs_before = {name: (run_dir / name).read_bytes() for name in ("results.csv", "model_train.csv")}
+
+    holder = resume_run(run_dir)  # now this object trains the run
+    with pytest.raises(RunDirectoryInUse):
+        resume_run(run_dir)
+    with pytest.raises(RunDirectoryInUse):
+        start_run(_tiny_config(), run_dir, overwrite=True)
+    refused = cli("train", "--resume", str(run_dir), "--quiet")
+    assert refused.returncode == 2
+    assert refused.stderr.strip().splitlines() == [
+        f"mbexplore: error: {run_dir} is being trained by another process (pid {os.getpid()}); "
+        "wait for it to end or stop it, then resume"
+    ]
+    replaced = cli("train", "cartpole", "--preset", "tiny", "--out", str(run_dir), "--overwrite", "--quiet")
+    assert replaced.returncode == 2 and "is being trained by another process" in replaced.stderr
+    # Nothing of the held run was touched: not cut back by a resume, not deleted by --overwrite.
+    assert {name: (run_dir / name).read_bytes() for name in logs_before} == logs_before
+    assert (run_dir / "checkpoints" / "state.pt").is_file()
+
+    holder.run(progress=False)
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "finished"
+    # The object paused at step 200 is stale now: it may not write over the finished run.
+    with pytest.raises(RunDirectoryInUse, match="was trained to step 210 elsewhere"):
+        paused.run(progress=False)
+    assert json.loads((run_dir / "status.json").read_text())["env_step"] == 210

@@ -12,8 +12,11 @@ status 2, before any run directory is created.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from mbexplore.config import AGENTS, ConfigError, ExperimentConfig, load_config, task_presets
@@ -220,7 +223,31 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}
     handler = handlers.get(args.command) or args.handler
     keep_freed_memory()  # planning reuses freed memory instead of refaulting it (runner/allocator.py)
-    return handler(args)
+    with terminate_as_interrupt():
+        return handler(args)
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt():
+    """Within: SIGTERM (``kill PID``, a batch scheduler's stop) ends a command as Ctrl-C does.
+
+    Python's default for SIGTERM is to die on the spot: a sweep then left its
+    worker processes training on unsupervised, and a second sweep could start
+    the same runs beside them. As a KeyboardInterrupt, the commands' own
+    handling runs: ``sweep`` stops its workers, ``train`` says how to resume.
+    """
+    if threading.current_thread() is not threading.main_thread():  # signals go to the main thread only
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -103,7 +103,8 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
     else:
         run = start_run(validate(job.config), directory.path)
         outcome, resumed_at = "started", 0
-    summary = run.run(progress=False, until=job.until)
+    with run:  # gives the run directory's lock back when the job ends, however it ends
+        summary = run.run(progress=False, until=job.until)
     return {
         "outcome": outcome,
         "finished": directory.is_finished(),  # False: paused at the sweep's --until step
@@ -423,10 +424,28 @@ def run_local(jobs: Sequence[SweepJob], workers: int, table: ProgressTable, refr
             table.poll()
             table.draw()
     except BaseException:
-        executor.shutdown(wait=False, cancel_futures=True)
+        # Interrupted (Ctrl-C, or SIGTERM via the CLI): the runs in flight stop
+        # too, rather than training on unsupervised; each resumes from its last
+        # saved state (written after every model training) when the sweep is run again.
+        _stop_workers(executor)
+        executor.shutdown(wait=True, cancel_futures=True)
         raise
     executor.shutdown(wait=True)
     table.draw()
+
+
+def _stop_workers(executor: concurrent.futures.ProcessPoolExecutor, timeout: float = 30.0) -> None:
+    """Terminate the pool's worker processes now and wait for them to end."""
+    terminate = getattr(executor, "terminate_workers", None)  # public from Python 3.14
+    if terminate is not None:
+        terminate()
+        return
+    processes = list((getattr(executor, "_processes", None) or {}).values())  # earlier Pythons: no public way
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout)
 
 
 PRIVATE_RAY_ENVIRONMENT = {

@@ -22,13 +22,20 @@ def default_run_dir(config: ExperimentConfig, root: str | Path = "runs") -> Path
 def start_run(
     config: ExperimentConfig, run_dir: str | Path, *, task: Task | None = None, overwrite: bool = False
 ) -> TrainingRun:
-    """A new run in ``run_dir``. An existing run there is replaced only with ``overwrite``."""
+    """A new run in ``run_dir``. An existing run there is replaced only with ``overwrite``.
+
+    The returned run holds the directory's lock until its ``close()`` (or the
+    process's end); :class:`~mbexplore.runner.run_dir.RunDirectoryInUse` when
+    another process trains there.
+    """
     directory = RunDirectory(run_dir)
     if directory.path.exists() and not directory.path.is_dir():
         raise RunDirectoryError(f"{directory.path} is a file, not a directory; choose another --out")
     status = directory.status()["status"]
     is_run = status in ("running", "finished") or directory.config_path.is_file()
-    if not is_run and directory.path.is_dir() and any(directory.path.iterdir()):
+    # (A lone .lock is what a process killed right after creating the directory leaves.)
+    foreign = directory.path.is_dir() and any(p != directory.lock_path for p in directory.path.iterdir())
+    if not is_run and foreign:
         # --overwrite deletes a run directory, never a folder of other files.
         raise RunDirectoryError(f"{directory.path} holds files that are not a run; choose another --out")
     if is_run and not overwrite:
@@ -38,9 +45,17 @@ def start_run(
             f"{directory.path} already holds {what}; use {hint}--overwrite to replace it, or another --out"
         )
     run = TrainingRun(config, directory, task)  # builds everything before anything is written
-    if directory.path.exists():
-        directory.remove()
-    directory.path.mkdir(parents=True)
+    # A run that another process is training is never replaced: its lock is
+    # taken before the old directory goes, and the new directory's right after.
+    replaced = directory.lock() if directory.path.is_dir() else None
+    try:
+        if directory.path.exists():
+            directory.remove()
+        directory.path.mkdir(parents=True)
+        run.lock = directory.lock()
+    finally:
+        if replaced is not None:
+            replaced.release()
     write_config(directory, config)
     directory.write_status("running", env_step=0, episodes=0)
     return run
@@ -49,25 +64,35 @@ def start_run(
 def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int | None = None) -> TrainingRun:
     """Continue the run in ``run_dir`` from its last checkpoint (or from the start if it has none).
 
-    ``num_steps`` may extend a run beyond its configured length.
+    ``num_steps`` may extend a run beyond its configured length. Like
+    :func:`start_run`, the run holds the directory's lock until ``close()``.
     """
     directory = RunDirectory(run_dir)
     if not directory.config_path.is_file():
         raise RunDirectoryError(f"{directory.path} is not a run directory (no config.yaml)")
-    config = load_run_config(directory.config_path)
-    if num_steps is not None and num_steps != config.train.num_steps:
-        if num_steps < config.train.num_steps:
-            raise RunDirectoryError(
-                f"--steps {num_steps} is below the run's train.num_steps={config.train.num_steps}; a resume can only extend"
-            )
-        config.train.num_steps = num_steps
-    run = TrainingRun(config, directory, task)
-    if not run.load_checkpoint():
-        # Killed before its first checkpoint: start over, keeping nothing half-done.
-        for log in (run.results, run.model_log, run.uncertainty_log):
-            log.path.unlink(missing_ok=True)
-    write_config(directory, config)
-    directory.write_status("running", env_step=run.env_step, episodes=run.episode)
+    # Taken before anything is read: loading a checkpoint cuts the logs back to it,
+    # which must never happen under a process still training the run.
+    lock = directory.lock()
+    try:
+        config = load_run_config(directory.config_path)
+        if num_steps is not None and num_steps != config.train.num_steps:
+            if num_steps < config.train.num_steps:
+                raise RunDirectoryError(
+                    f"--steps {num_steps} is below the run's train.num_steps={config.train.num_steps}; "
+                    "a resume can only extend"
+                )
+            config.train.num_steps = num_steps
+        run = TrainingRun(config, directory, task)
+        if not run.load_checkpoint():
+            # Killed before its first checkpoint: start over, keeping nothing half-done.
+            for log in (run.results, run.model_log, run.uncertainty_log):
+                log.path.unlink(missing_ok=True)
+        write_config(directory, config)
+        directory.write_status("running", env_step=run.env_step, episodes=run.episode)
+    except BaseException:
+        lock.release()
+        raise
+    run.lock = lock
     return run
 
 
@@ -81,4 +106,5 @@ def train(
 ) -> RunSummary:
     """Train one run to completion and return its summary (the Python API)."""
     path = Path(run_dir) if run_dir is not None else default_run_dir(config)
-    return start_run(config, path, task=task, overwrite=overwrite).run(progress=progress)
+    with start_run(config, path, task=task, overwrite=overwrite) as run:
+        return run.run(progress=progress)

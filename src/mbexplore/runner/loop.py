@@ -34,6 +34,8 @@ from mbexplore.runner.run_dir import (
     RESULTS_COLUMNS,
     UNCERTAINTY_COLUMNS,
     RunDirectory,
+    RunDirectoryInUse,
+    RunLock,
     atomic_torch_save,
     atomic_write_text,
 )
@@ -68,6 +70,9 @@ class TrainingRun:
     def __init__(self, config: ExperimentConfig, run_dir: RunDirectory, task: Task | None = None):
         self.config = config
         self.run_dir = run_dir
+        # The run directory's lock, taken by start_run / resume_run for as long as this
+        # object trains there; close() (or the process's end) gives it back.
+        self.lock: RunLock | None = None
         self.task = task or get_task(config.task, config.train.trial_length)
         self.device = resolve_device(config.device)
         # Child i of a SeedSequence depends only on (seed, i): a stream added at the
@@ -139,6 +144,35 @@ class TrainingRun:
         self._tb = None
         self._start = time.perf_counter()
 
+    def close(self) -> None:
+        """Give back the run directory's lock (the run can be resumed by another process)."""
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+
+    def _hold_lock(self) -> None:
+        """Take the run directory's lock unless this object holds it already (start_run /
+        resume_run took it); refuse when another process trained the run since it was loaded."""
+        if self.lock is not None and self.lock.held:
+            return
+        self.lock = self.run_dir.lock()
+        saved_step = self.run_dir.status().get("env_step")
+        if isinstance(saved_step, int) and saved_step != self.env_step:
+            self.close()
+            raise RunDirectoryInUse(
+                f"{self.run_dir.path} was trained to step {saved_step} elsewhere since this run object "
+                f"was at step {self.env_step}; resume it again (mbexplore.resume_run)"
+            )
+
+    def __enter__(self) -> "TrainingRun":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     # ------------------------------------------------------------------ the loop
 
     @property
@@ -157,21 +191,22 @@ class TrainingRun:
         """
         cfg = self.config.train
         stop = cfg.num_steps if until is None else min(until, cfg.num_steps)
-        for log in (self.results, self.model_log, self.uncertainty_log):
-            log.ensure()
-        bar = _progress_bar(cfg.num_steps, self.env_step, progress, self.config)
+        self._hold_lock()
         try:
-            while self.env_step < stop:
-                self._one_step(bar)
-            if 0 < self.env_step < cfg.num_steps and self.state_saved_at_step != self.env_step:
-                self.save_checkpoint(model_snapshot=False)
+            for log in (self.results, self.model_log, self.uncertainty_log):
+                log.ensure()
+            bar = _progress_bar(cfg.num_steps, self.env_step, progress, self.config)
+            try:
+                while self.env_step < stop:
+                    self._one_step(bar)
+                if 0 < self.env_step < cfg.num_steps and self.state_saved_at_step != self.env_step:
+                    self.save_checkpoint(model_snapshot=False)
+            finally:
+                bar.close()
+            if self.env_step >= cfg.num_steps:
+                self.run_dir.write_status("finished", env_step=self.env_step, episodes=self.episode)
         finally:
-            bar.close()
-            if self._tb is not None:
-                self._tb.close()
-                self._tb = None
-        if self.env_step >= cfg.num_steps:
-            self.run_dir.write_status("finished", env_step=self.env_step, episodes=self.episode)
+            self.close()  # the logs are complete up to the saved state: others may resume now
         return self.summary()
 
     def _one_step(self, bar) -> None:

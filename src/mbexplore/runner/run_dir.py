@@ -8,6 +8,7 @@ Layout of ``runs/<task>/<agent>/seed_<n>/``::
     model_train.csv        one row per model training
     uncertainty.csv        one row per model training: eps and the eq. 3.4 uncertainties
     tensorboard/           TensorBoard event files
+    .lock                  held (flock) by the one process training the run
     checkpoints/
         state.pt           the latest full training state (everything a resume needs)
         model_<step>.pt    the model at every ``freq_model_checkpoint`` steps
@@ -17,6 +18,13 @@ written to a temporary name and renamed into place, so a kill at any moment
 leaves either the old or the new version. The CSV logs may end with rows
 written after the last checkpoint (or half a row, after ``kill -9``); a resume
 cuts them back to the row counts recorded in the checkpoint.
+
+Only one process may train a run at a time: starting or resuming one takes an
+exclusive ``flock`` on ``.lock`` (:meth:`RunDirectory.lock`), which the
+operating system drops when that process ends, however it ends. A second
+``train --resume`` or sweep on the same run is refused with one line, rather
+than two processes appending to the same logs and overwriting each other's
+checkpoints.
 """
 
 from __future__ import annotations
@@ -32,6 +40,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+try:  # POSIX; elsewhere runs are not locked (see RunLock)
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None
 
 RESULTS_COLUMNS = (
     "env_step", "episode", "episode_reward", "episode_length", "wall_time",
@@ -131,6 +144,55 @@ def _format(value: Any) -> str:
     return str(value)
 
 
+class RunDirectoryInUse(RuntimeError):
+    """Another process holds the run's lock (one line for the user)."""
+
+
+class RunLock:
+    """An exclusive, non-blocking ``flock`` on a run directory's ``.lock`` file.
+
+    Held until :meth:`release` or until the holding process exits (the kernel
+    drops it, also after ``kill -9``), so a lock is never left stale. The file
+    holds the holder's pid, for the message a second process gets. Where
+    ``fcntl`` does not exist (Windows) this does nothing.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._handle = None
+
+    def acquire(self) -> "RunLock":
+        if fcntl is None:
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(self.path, "a+")
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            handle.close()
+            raise RunDirectoryInUse(
+                f"{self.path.parent} is being trained by another process (pid {holder}); "
+                "wait for it to end or stop it, then resume"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        self._handle = handle
+        return self
+
+    @property
+    def held(self) -> bool:
+        return self._handle is not None
+
+    def release(self) -> None:
+        if self._handle is not None:
+            self._handle.close()  # closing the descriptor drops the flock
+            self._handle = None
+
+
 class RunDirectory:
     """One run's folder (see the module docstring for its layout)."""
 
@@ -157,6 +219,14 @@ class RunDirectory:
     @property
     def tensorboard_dir(self) -> Path:
         return self.path / "tensorboard"
+
+    @property
+    def lock_path(self) -> Path:
+        return self.path / ".lock"
+
+    def lock(self) -> RunLock:
+        """Take the run's lock (:class:`RunDirectoryInUse` when another process holds it)."""
+        return RunLock(self.lock_path).acquire()
 
     def model_checkpoint_path(self, env_step: int) -> Path:
         return self.checkpoint_dir / f"model_{env_step:08d}.pt"
