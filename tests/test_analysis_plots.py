@@ -118,6 +118,7 @@ def test_epsilon_uncertainty_and_bar_figures(run_root, reference):
         assert bar.mean == pytest.approx(np.mean(per_seed)) and bar.std == pytest.approx(np.std(per_seed))
     heights = sorted(p.get_height() for p in bars.axes.patches)
     assert heights == pytest.approx(sorted(b.mean for b in bars.bars))
+    assert not bars.axes.texts  # every bar is over all seeds of its agent
 
     transfer = figures["transfer"]
     assert len(transfer.axes.patches) == 4  # variants v2, v4 x 2 agents
@@ -176,3 +177,16 @@ def test_plot_commands_default_smoothing_is_the_librarys():
 
     args = build_parser().parse_args(["plot", "root", "--out", "figs"])
     assert args.smooth == DEFAULT_SMOOTHING
+
+
+def test_a_checkpoint_evaluated_for_some_seeds_only_is_labelled_so(run_root):
+    """A bar over fewer seeds than its agent has runs says how many, e.g. an old evaluation of one seed."""
+    seed = SEEDS["pets"][0]
+    evaluation = run_root / "cartpole" / "pets" / f"seed_{seed}" / "evaluation.csv"
+    with open(evaluation, "a") as handle:
+        handle.write("2000,default,0,123.0,7\n")
+    figures = figures_by_kind(make_figures(discover_runs(run_root), "train", None))
+    bars = figures["checkpoint_evaluation"]
+    lone = [b for b in bars.bars if b.group == "2000"]
+    assert [(b.label, b.num_seeds, b.mean) for b in lone] == [("pets", 1, 123.0)]
+    assert [t.get_text() for t in bars.axes.texts] == [f"1 of {len(SEEDS['pets'])} seeds"]

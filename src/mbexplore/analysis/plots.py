@@ -336,7 +336,9 @@ def _evaluation_means(run: RunRecord) -> dict[tuple[int, str], float]:
     return {key: float(np.mean(values)) for key, values in sums.items()}
 
 
-def _draw_bars(ax, groups: list[str], bars: list[Bar], agents: list[str]) -> None:
+def _draw_bars(ax, groups: list[str], bars: list[Bar], agents: list[str], seeds_per_agent: dict[str, int]) -> None:
+    """Grouped bars; a bar over fewer seeds than its agent has runs says so ("1 of 3 seeds"),
+    since checkpoints evaluated for some seeds only are otherwise indistinguishable."""
     width = 0.8 / max(1, len(agents))
     for i, agent in enumerate(agents):
         mine = [b for b in bars if b.label == agent]
@@ -345,6 +347,10 @@ def _draw_bars(ax, groups: list[str], bars: list[Bar], agents: list[str]) -> Non
         positions = [groups.index(b.group) - 0.4 + width * (i + 0.5) for b in mine]
         ax.bar(positions, [b.mean for b in mine], width, yerr=[b.std for b in mine], capsize=3,
                color=agent_color(agent), label=agent)
+        for x, bar in zip(positions, mine):
+            if bar.num_seeds < seeds_per_agent.get(agent, 0):
+                ax.annotate(f"{bar.num_seeds} of {seeds_per_agent[agent]} seeds", (x, bar.mean + bar.std),
+                            xytext=(0, 3), textcoords="offset points", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(range(len(groups)))
 
 
@@ -380,7 +386,7 @@ def plot_checkpoint_evaluation(
     ax = figure.axes[0]
     result = PlotResult(f"{task}_checkpoint_evaluation", task, "checkpoint_evaluation", figure)
     result.bars = _bars_from(values, groups, agents)
-    _draw_bars(ax, groups, result.bars, agents)
+    _draw_bars(ax, groups, result.bars, agents, {a: len(r) for a, r in runs_by_agent.items()})
     if x_axis == "total":
         ax.set_xticklabels([f"{s}\n({np.mean(totals[s]):.0f} in all)" for s in steps])
         ax.set_xlabel("checkpoint: training steps (all environment steps)")
@@ -416,7 +422,7 @@ def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotR
     ax = figure.axes[0]
     result = PlotResult(f"{task}_transfer", task, "transfer", figure)
     result.bars = _bars_from(values, groups, agents)
-    _draw_bars(ax, groups, result.bars, agents)
+    _draw_bars(ax, groups, result.bars, agents, {a: len(r) for a, r in runs_by_agent.items()})
     ax.set_xticklabels(groups)
     _finish_legend(ax)
     return result
