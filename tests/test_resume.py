@@ -163,6 +163,30 @@ def test_a_run_being_trained_is_neither_resumed_nor_replaced_by_another_process(
     holder.run(progress=False)
     assert json.loads((run_dir / "status.json").read_text())["status"] == "finished"
     # The object paused at step 200 is stale now: it may not write over the finished run.
-    with pytest.raises(RunDirectoryInUse, match="was trained to step 210 elsewhere"):
+    with pytest.raises(RunDirectoryInUse, match="was saved at step 210 by another process since this run object saved or loaded step 200"):
         paused.run(progress=False)
     assert json.loads((run_dir / "status.json").read_text())["env_step"] == 210
+
+
+def test_a_run_object_stopped_past_its_last_save_may_go_on(tmp_path):
+    """Ctrl-C in a Python session stops a run between saves; the same object is still the
+    run's last writer, so calling run() again continues it (nothing else touched the run)."""
+    from mbexplore.runner.api import start_run
+
+    run_dir = tmp_path / "run"
+    run = start_run(_tiny_config(), run_dir)
+    one_step = run._one_step
+
+    def interrupted_at_205(bar):
+        one_step(bar)
+        if run.env_step == 205:
+            raise KeyboardInterrupt
+
+    run._one_step = interrupted_at_205
+    with pytest.raises(KeyboardInterrupt):
+        run.run(progress=False)
+    assert run.lock is None and json.loads((run_dir / "status.json").read_text())["env_step"] == 200
+    run._one_step = one_step
+    run.run(progress=False)
+    assert json.loads((run_dir / "status.json").read_text()) == {
+        "status": "finished", "env_step": 210, "episodes": run.episode}

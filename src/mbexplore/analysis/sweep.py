@@ -103,8 +103,7 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
     else:
         run = start_run(validate(job.config), directory.path)
         outcome, resumed_at = "started", 0
-    with run:  # gives the run directory's lock back when the job ends, however it ends
-        summary = run.run(progress=False, until=job.until)
+    summary = run.run(progress=False, until=job.until)  # gives the run directory's lock back, however it ends
     return {
         "outcome": outcome,
         "finished": directory.is_finished(),  # False: paused at the sweep's --until step

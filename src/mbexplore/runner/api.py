@@ -24,9 +24,10 @@ def start_run(
 ) -> TrainingRun:
     """A new run in ``run_dir``. An existing run there is replaced only with ``overwrite``.
 
-    The returned run holds the directory's lock until its ``close()`` (or the
-    process's end); :class:`~mbexplore.runner.run_dir.RunDirectoryInUse` when
-    another process trains there.
+    The returned run holds the directory's lock until its ``run()`` returns
+    (or ``close()``, or the process's end);
+    :class:`~mbexplore.runner.run_dir.RunDirectoryInUse` when another process
+    trains there.
     """
     directory = RunDirectory(run_dir)
     if directory.path.exists() and not directory.path.is_dir():
@@ -65,7 +66,7 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
     """Continue the run in ``run_dir`` from its last checkpoint (or from the start if it has none).
 
     ``num_steps`` may extend a run beyond its configured length. Like
-    :func:`start_run`, the run holds the directory's lock until ``close()``.
+    :func:`start_run`, the run holds the directory's lock until ``run()`` returns.
     """
     directory = RunDirectory(run_dir)
     if not directory.config_path.is_file():
@@ -106,5 +107,4 @@ def train(
 ) -> RunSummary:
     """Train one run to completion and return its summary (the Python API)."""
     path = Path(run_dir) if run_dir is not None else default_run_dir(config)
-    with start_run(config, path, task=task, overwrite=overwrite) as run:
-        return run.run(progress=progress)
+    return start_run(config, path, task=task, overwrite=overwrite).run(progress=progress)

@@ -155,16 +155,20 @@ class TrainingRun:
 
     def _hold_lock(self) -> None:
         """Take the run directory's lock unless this object holds it already (start_run /
-        resume_run took it); refuse when another process trained the run since it was loaded."""
+        resume_run took it); refuse when another process saved the run since this object did."""
         if self.lock is not None and self.lock.held:
             return
         self.lock = self.run_dir.lock()
+        # The status names the step of the last saved state. If it is not the one this
+        # object last saved or loaded (0: none yet), someone else trained the run meanwhile.
+        # (An object stopped by Ctrl-C past its last save may go on: it is still the last writer.)
         saved_step = self.run_dir.status().get("env_step")
-        if isinstance(saved_step, int) and saved_step != self.env_step:
+        own_step = self.state_saved_at_step or 0
+        if isinstance(saved_step, int) and saved_step != own_step:
             self.close()
             raise RunDirectoryInUse(
-                f"{self.run_dir.path} was trained to step {saved_step} elsewhere since this run object "
-                f"was at step {self.env_step}; resume it again (mbexplore.resume_run)"
+                f"{self.run_dir.path} was saved at step {saved_step} by another process since this run "
+                f"object saved or loaded step {own_step}; resume it again (mbexplore.resume_run)"
             )
 
     def __enter__(self) -> "TrainingRun":
