@@ -190,3 +190,42 @@ def test_a_run_object_stopped_past_its_last_save_may_go_on(tmp_path):
     run.run(progress=False)
     assert json.loads((run_dir / "status.json").read_text()) == {
         "status": "finished", "env_step": 210, "episodes": run.episode}
+
+
+def test_atomic_writes_keep_the_users_umask_and_leave_nothing_behind(tmp_path, monkeypatch):
+    from mbexplore.runner import run_dir as run_dir_module
+
+    target = tmp_path / "status.json"
+    previous = os.umask(0o077)
+    try:
+        run_dir_module.atomic_write_text(target, "private\n")
+        assert target.stat().st_mode & 0o777 == 0o600
+        os.umask(0o022)
+        run_dir_module.atomic_write_text(target, "shared\n")
+        assert target.stat().st_mode & 0o777 == 0o644  # what open(path, "w") gives; mkstemp would give 0600
+    finally:
+        os.umask(previous)
+    assert target.read_text() == "shared\n"
+
+    def failing_replace(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(run_dir_module.os, "replace", failing_replace)
+    with pytest.raises(OSError, match="disk full"):
+        run_dir_module.atomic_write_text(target, "lost\n")
+    assert target.read_text() == "shared\n"  # the old version stays whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["status.json"]  # and no temporary file is left
+
+
+@pytest.mark.slow
+def test_a_run_directory_is_readable_like_any_file_its_user_writes(cli, tmp_path):
+    previous = os.umask(0o022)
+    try:
+        result = cli(*ARGS[:5], "--steps", "150", "--out", str(tmp_path / "run"))
+    finally:
+        os.umask(previous)
+    assert result.returncode == 0, result.stderr
+    files = [p for p in (tmp_path / "run").rglob("*") if p.is_file()]
+    assert any(p.name == "state.pt" for p in files) and any(p.name == "config.yaml" for p in files)
+    modes = {str(p.relative_to(tmp_path)): oct(p.stat().st_mode & 0o777) for p in files}
+    assert set(modes.values()) == {"0o644"}, modes

@@ -33,8 +33,8 @@ import csv
 import io
 import json
 import os
+import secrets
 import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -70,10 +70,28 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _create_temporary_beside(path: Path) -> tuple[int, Path]:
+    """Create a new, empty file next to ``path`` under a random name; returns (fd, its path).
+
+    Unlike ``tempfile.mkstemp`` (always mode 0600), the file is created with
+    mode 0666 less the process's umask, as ``open(path, "w")`` would: the
+    renamed result keeps that mode, so a run directory or report on a shared
+    machine is as readable as every other file its user writes.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        candidate = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(candidate, flags, 0o666), candidate
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"could not create a temporary file beside {path}")
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _create_temporary_beside(path)
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
