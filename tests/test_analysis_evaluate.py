@@ -5,17 +5,26 @@ from __future__ import annotations
 import csv
 import dataclasses
 import shutil
+import threading
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from mbexplore.analysis.evaluate import already_evaluated, episode_seeds, load_checkpoint_model, run_episodes
-from mbexplore.analysis.runs import CHECKPOINT_UNCERTAINTY_COLUMNS, EVALUATION_COLUMNS
+from mbexplore.analysis.evaluate import (
+    already_evaluated,
+    episode_seeds,
+    load_checkpoint_model,
+    merge_evaluation_rows,
+    record_evaluation_rows,
+    run_episodes,
+)
+from mbexplore.analysis.runs import CHECKPOINT_UNCERTAINTY_COLUMNS, EVALUATION_COLUMNS, read_csv, write_csv
 from mbexplore.cli import main
 from mbexplore.config import load_run_config
 from mbexplore.runner.build import build_model, seeded_generator
+from mbexplore.runner.run_dir import exclusive_file_lock
 from mbexplore.tasks import get_task
 from mbexplore.tasks.cartpole import cartpole_reward
 
@@ -88,6 +97,27 @@ def test_already_evaluated_needs_the_requested_episodes_of_the_seed():
 
 
 @pytest.mark.slow
+def test_two_evaluations_of_one_run_at_the_same_moment_keep_both_their_rows(tmp_path):
+    path = tmp_path / "evaluation.csv"
+
+    def rows(checkpoint, variant):
+        return [{"checkpoint": checkpoint, "task_variant": variant, "episode": 0, "return": 1.5, "eval_seed": 7}]
+
+    record_evaluation_rows(path, rows(100, "default"))
+    # Another evaluation is between its read and its write of evaluation.csv ...
+    with exclusive_file_lock(tmp_path / ".evaluation.lock"):
+        other_rows = read_csv(path, EVALUATION_COLUMNS)
+        writer = threading.Thread(target=record_evaluation_rows, args=(path, rows(200, "default")))
+        writer.start()
+        writer.join(timeout=0.5)
+        assert writer.is_alive()  # ... so this one waits for it instead of merging into the old file
+        write_csv(path, EVALUATION_COLUMNS, merge_evaluation_rows(other_rows, rows(100, "backwards")))
+    writer.join(timeout=10)
+    assert not writer.is_alive()
+    kept = {(int(r["checkpoint"]), r["task_variant"]) for r in read_csv(path, EVALUATION_COLUMNS)}
+    assert kept == {(100, "default"), (100, "backwards"), (200, "default")}
+
+
 def test_skip_done_continues_an_evaluation_without_redoing_it(trained_run, capsys):
     run = trained_run.parent / "seed_skip"
     shutil.copytree(trained_run, run)

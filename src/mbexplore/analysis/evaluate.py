@@ -31,6 +31,7 @@ from mbexplore.analysis.runs import DEFAULT_VARIANT, EVALUATION_COLUMNS, Analysi
 from mbexplore.config import ConfigError, ExperimentConfig, parse_overrides, validate
 from mbexplore.models import DynamicsModel
 from mbexplore.runner.build import build_model, build_mpc_agent, resolve_device, seeded_generator
+from mbexplore.runner.run_dir import exclusive_file_lock
 from mbexplore.tasks import Task, get_task
 
 EVALUATION_OVERRIDE_SECTIONS = ("planner", "device")
@@ -213,6 +214,19 @@ class EvaluationPlan:
     device: torch.device
 
 
+def record_evaluation_rows(path: Path, new: list[dict]) -> None:
+    """Merge ``new`` into the ``evaluation.csv`` at ``path`` (atomically rewritten).
+
+    The read, merge and write happen under a lock on the run's
+    ``.evaluation.lock``, so two evaluations of one run finishing a checkpoint
+    at the same moment both keep their rows; the training lock is not taken,
+    since evaluating a run while it trains is a real use.
+    """
+    with exclusive_file_lock(path.parent / ".evaluation.lock"):
+        rows = merge_evaluation_rows(read_csv(path, EVALUATION_COLUMNS), new)
+        write_csv(path, EVALUATION_COLUMNS, rows)
+
+
 def plan_evaluation(
     run: RunRecord, checkpoint: str, variants: Sequence[str], overrides: Sequence[str], device: str | None
 ) -> EvaluationPlan:
@@ -275,8 +289,7 @@ def evaluate_run(
                  "return": r.episode_return, "eval_seed": r.eval_seed}
                 for r in results
             ]
-            rows = merge_evaluation_rows(read_csv(path, EVALUATION_COLUMNS), new)
-            write_csv(path, EVALUATION_COLUMNS, rows)
+            record_evaluation_rows(path, new)
             all_new.extend(new)
             if report is not None:
                 returns = [r.episode_return for r in results]

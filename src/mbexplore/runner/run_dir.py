@@ -9,6 +9,7 @@ Layout of ``runs/<task>/<agent>/seed_<n>/``::
     uncertainty.csv        one row per model training: eps and the eq. 3.4 uncertainties
     tensorboard/           TensorBoard event files
     .lock                  held (flock) by the one process training the run
+    evaluation.csv         written by ``mbexplore evaluate`` (its updates serialised by .evaluation.lock)
     checkpoints/
         state.pt           the latest full training state (everything a resume needs)
         model_<step>.pt    the model at every ``freq_model_checkpoint`` steps
@@ -29,13 +30,14 @@ checkpoints.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import os
 import secrets
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -209,6 +211,27 @@ class RunLock:
         if self._handle is not None:
             self._handle.close()  # closing the descriptor drops the flock
             self._handle = None
+
+
+@contextlib.contextmanager
+def exclusive_file_lock(path: Path) -> Iterator[None]:
+    """Hold a blocking, exclusive ``flock`` on ``path`` (created if missing) for the block.
+
+    For short read-merge-write updates of one file by processes that may run
+    at the same moment (two ``evaluate`` commands on one run): the second waits
+    for the first's write instead of merging into the version before it.
+    Where ``fcntl`` does not exist (Windows) this does nothing.
+    """
+    if fcntl is None:  # pragma: no cover - Windows
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 class RunDirectory:
