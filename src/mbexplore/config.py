@@ -3,9 +3,10 @@
 A run's configuration is assembled in layers, later layers winning:
 
 1. the schema defaults below (the thesis's shared settings),
-2. the task preset ``presets/tasks/<task>/<preset>.yaml`` (the thesis's per-task
-   hyperparameters, SPEC table), including its optional ``per_agent:`` section,
-3. the agent preset ``presets/agents/<agent>.yaml``,
+2. the agent preset ``presets/agents/<agent>.yaml``,
+3. the task preset ``presets/tasks/<task>/<preset>.yaml`` (the thesis's per-task
+   hyperparameters, SPEC table), then its optional ``per_agent:`` section for
+   this agent (so a tiny preset can cut an agent's D_unc trajectories),
 4. a user YAML file (``--config FILE``),
 5. ``key=value`` overrides from the command line.
 
