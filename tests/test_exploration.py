@@ -104,6 +104,30 @@ def test_adaptive_uncertainty_frequency(eps, trial, steps, expected):
     assert adaptive_frequency(eps, trial, steps) == expected
 
 
+@pytest.mark.slow
+def test_the_d_unc_interval_follows_the_eps_in_force_at_the_collection(tmp_path):
+    """SPEC's adaptive interval, with the eps of the previous training (the thesis's code
+    sets the interval before it updates eps on the fresh D_unc); at the first collection eps is 1."""
+    directory = RunDirectory(tmp_path / "run")
+    directory.path.mkdir()
+    config = load_config("cartpole", "explore-random", preset="tiny",
+                         overrides=[*SMALL, "train.num_steps=10000000"])  # so the cap num_steps / 10 never binds
+    TrainingRun(config, directory).run(progress=False, until=460)
+    rows = _rows(directory.path / "uncertainty.csv")
+    refreshed = [i for i, r in enumerate(rows) if r["d_unc_refreshed"] == "1"]
+    assert len(refreshed) >= 2  # at the first training (200) and once the first interval has passed
+    eps_before = 1.0
+    for i, row in enumerate(rows):
+        if i in refreshed:
+            assert int(row["uncertainty_sample_freq"]) == adaptive_frequency(eps_before, 200, 10_000_000)
+        else:
+            assert row["uncertainty_sample_freq"] == rows[i - 1]["uncertainty_sample_freq"]
+        eps_before = float(row["epsilon"])
+    # eps changed between the collections, so the eps after the update would give other intervals
+    assert any(adaptive_frequency(float(rows[i]["epsilon"]), 200, 10_000_000) != int(rows[i]["uncertainty_sample_freq"])
+               for i in refreshed)
+
+
 def test_uncertainty_sampling_schedule():
     sampling = UncertaintySampling(frequency=200, adaptive=True, trial_length=200, num_steps=3000)
     assert sampling.due(200)
@@ -440,6 +464,12 @@ def test_uncertainty_log_columns_are_eq_3_4_on_the_named_data(tmp_path):
     assert float(last["uncertainty_trial"]) == pytest.approx(eq_3_4(data["obs"][-trial:], data["action"][-trial:]),
                                                              rel=1e-4)
     assert float(last["model_uncertainty"]) == pytest.approx(eq_3_4(run.d_unc["obs"], run.d_unc["action"]), rel=1e-4)
+    # D_unc is trials of trial_length steps, not episodes: cart-pole's random episodes end
+    # after ~25 steps, and the environment is reset inside a trial (SPEC; the thesis's code).
+    expected = config.exploration.num_uncertainty_trajectories * trial
+    assert len(run.d_unc["obs"]) == expected and int(last["d_unc_size"]) == expected
+    assert run.uncertainty_env_steps == expected * sum(int(r["d_unc_refreshed"]) for r in
+                                                       _rows(directory.path / "uncertainty.csv"))
     sigmas = [float(r["model_uncertainty"]) for r in _rows(directory.path / "uncertainty.csv")]
     assert float(last["sigma_max"]) == pytest.approx(max(sigmas), rel=1e-12)
     assert float(last["epsilon"]) == pytest.approx(min(1.0, sigmas[-1] / max(sigmas)), rel=1e-9)

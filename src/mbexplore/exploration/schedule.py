@@ -14,8 +14,10 @@ thesis's law.
 D_unc is collected at the first training and again once at least ``freq``
 training steps have passed since the last collection; ``freq`` starts at
 ``uncertainty_sample_freq`` and, when adaptive, is set after each collection to
-``int(min(max(trial_length / eps, trial_length), num_steps / 10))``, using
-the eps computed on the fresh D_unc (SPEC).
+``int(min(max(trial_length / eps, trial_length), num_steps / 10))`` (SPEC),
+with the eps in force at the collection, i.e. the previous training's: the
+thesis's code sets the interval before it updates eps on the fresh D_unc
+(at the first collection eps is 1, so the first interval is ``trial_length``).
 """
 
 from __future__ import annotations

@@ -317,10 +317,12 @@ class TrainingRun:
             if self.sampling.due(self.env_step):
                 self.collect_uncertainty_data()
                 refreshed = True
+                # The next interval follows the eps in force when D_unc was
+                # collected (the previous training's), as the thesis's code
+                # sets it before its eps update (schedule.py).
+                self.sampling.collected(self.env_step, self.objective.epsilon)
             self.model_uncertainty = self._mean_disagreement(self.d_unc["obs"], self.d_unc["action"])
             self.objective.epsilon = self.epsilon_schedule.update(self.model_uncertainty)
-            if refreshed:
-                self.sampling.collected(self.env_step, self.objective.epsilon)
         self.uncertainty_log.append(
             {
                 "env_step": self.env_step,
@@ -342,14 +344,23 @@ class TrainingRun:
             tb.add_scalar("exploration/epsilon", self.epsilon, self.env_step)
 
     def collect_uncertainty_data(self) -> None:
-        """Fill D_unc with ``num_uncertainty_trajectories`` episodes of pi_u on the second env."""
+        """Fill D_unc with ``num_uncertainty_trajectories`` trials of pi_u on the second env.
+
+        A trial is ``trial_length`` steps, the environment reset whenever an
+        episode ends inside it (SPEC; the thesis's code collects step counts,
+        not episodes): on a task whose random-policy episodes end early, such
+        as cart-pole's ~25 steps, D_unc still holds
+        ``num_uncertainty_trajectories x trial_length`` transitions.
+        """
+        trial_length = self.config.train.trial_length
         observations, actions = [], []
         for _ in range(self.config.exploration.num_uncertainty_trajectories):
-            obs, _ = self.unc_env.reset(seed=None if self.unc_env_seeded else self.unc_env_seed)
-            self.unc_env_seeded = True
-            self.unc_agent.reset()
-            done = False
-            while not done:
+            done = True
+            for _ in range(trial_length):
+                if done:
+                    obs, _ = self.unc_env.reset(seed=None if self.unc_env_seeded else self.unc_env_seed)
+                    self.unc_env_seeded = True
+                    self.unc_agent.reset()
                 action = self.unc_agent.act(obs)
                 observations.append(obs)
                 actions.append(action)
