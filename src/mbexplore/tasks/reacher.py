@@ -55,34 +55,41 @@ GOAL_STD = 0.1
 CTRL_COST = 0.01
 
 
-def _rotation(axis: str, angle: torch.Tensor) -> torch.Tensor:
-    """Rotations about a coordinate axis: angle (N,) -> (N, 3, 3)."""
-    c, s = torch.cos(angle), torch.sin(angle)
-    one, zero = torch.ones_like(angle), torch.zeros_like(angle)
-    rows = {
-        "x": [[one, zero, zero], [zero, c, -s], [zero, s, c]],
-        "y": [[c, zero, s], [zero, one, zero], [-s, zero, c]],
-        "z": [[c, -s, zero], [s, c, zero], [zero, zero, one]],
-    }[axis]
-    return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)
+def _rotate(axis: str, cos, sin, x, y, z):
+    """A vector ``(x, y, z)`` rotated about a coordinate axis by the angle of ``cos``/``sin``.
+
+    Components are (N,) tensors or Python floats (the constant end-effector
+    offset before the first rotation).
+    """
+    if axis == "x":
+        return x, cos * y - sin * z, sin * y + cos * z
+    if axis == "y":
+        return cos * x + sin * z, y, cos * z - sin * x
+    return cos * x - sin * y, sin * x + cos * y, z
 
 
 def end_effector(joint_angles: torch.Tensor) -> torch.Tensor:
     """Forward kinematics of the arm: joint angles (N, 7) -> end-effector position (N, 3).
 
-    Walks the chain from the shoulder: at each joint, move by its offset in
-    the current frame, then rotate the frame about the joint's axis.
+    With ``R_i`` the rotation of joint ``i`` about its axis and ``o_i`` its
+    offset in the frame before it, the end effector is
+    ``shoulder + o_0 + R_0 (o_1 + R_1 (o_2 + ... + R_6 ee))``: evaluated from the
+    hand inwards, each joint rotates one 3-vector per row about a coordinate
+    axis (two components change), so the whole chain is ~60 elementwise ops on
+    (N,) columns. (Chaining 3 x 3 frame matrices, as the forward walk would,
+    costs 15x more at the planner's 5,000 rows: stacking each rotation matrix
+    and each batched 3 x 3 matmul is a separate small kernel.)
     """
     assert joint_angles.ndim == 2 and joint_angles.shape[1] == 7
-    n = joint_angles.shape[0]
-    dtype, device = joint_angles.dtype, joint_angles.device
-    position = torch.tensor(SHOULDER_POS, dtype=dtype, device=device).expand(n, 3)
-    frame = torch.eye(3, dtype=dtype, device=device).expand(n, 3, 3)
-    for i, (offset, axis) in enumerate(zip(JOINT_OFFSETS, JOINT_AXES)):
-        if any(offset):
-            position = position + frame @ torch.tensor(offset, dtype=dtype, device=device)
-        frame = frame @ _rotation(axis, joint_angles[:, i])
-    return position + frame @ torch.tensor(EE_OFFSET, dtype=dtype, device=device)
+    angles = joint_angles.t().contiguous()  # (7, N): each joint's angles contiguous
+    cos, sin = torch.cos(angles), torch.sin(angles)
+    x, y, z = EE_OFFSET
+    for i in reversed(range(7)):
+        x, y, z = _rotate(JOINT_AXES[i], cos[i], sin[i], x, y, z)
+        ox, oy, oz = JOINT_OFFSETS[i]
+        x, y, z = x + ox, y + oy, z + oz
+    sx, sy, sz = SHOULDER_POS
+    return torch.stack([x + sx, y + sy, z + sz], dim=-1)
 
 
 def reacher_reward(action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
