@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import os
 import re
 from html.parser import HTMLParser
 
@@ -111,6 +112,28 @@ def test_report_without_reference(tmp_path):
     assert "--x total --no-reference --smooth 0</pre>" in text
     assert main(["report", str(root), "--out", str(tmp_path / "bad.html"), "--smooth", "-1"]) == 2
     assert not (tmp_path / "bad.html").exists()
+
+
+def test_report_says_which_runs_are_finished_training_or_stopped(tmp_path):
+    from mbexplore.runner.run_dir import RunDirectory
+
+    root = make_run_root(tmp_path / "runs", evaluation=False)
+    stopped = RunDirectory(root / "cartpole" / "pets" / "seed_1")
+    stopped.write_status("running", env_step=1000, episodes=5)  # as --until or a crash leaves it
+    training = RunDirectory(root / "cartpole" / "pets" / "seed_2")
+    training.write_status("running", env_step=1200, episodes=6)
+    held = training.lock()
+    try:
+        out = tmp_path / "r.html"
+        assert main(["report", str(root), "--out", str(out), "--quiet"]) == 0
+    finally:
+        held.release()
+    states = re.findall(r'<tr><td class="left">([^<]+)</td><td>(\d+)</td><td class="left">([^<]+)</td>', out.read_text())
+    by_run = {(agent, int(seed)): state for agent, seed, state in states}
+    assert by_run[("pets", 1)] == "stopped at step 1,000 (resumable)"
+    assert by_run[("pets", 2)] == f"training (pid {os.getpid()})"
+    assert by_run[("pets", 0)] == by_run[("explore-random", 2)] == "finished"
+    assert len(by_run) == 7
 
 
 def test_packaged_thesis_logs_reproduce_the_reference_readme_table():

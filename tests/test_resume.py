@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -123,12 +124,54 @@ def test_a_run_directory_lock_has_one_holder_and_is_given_back(tmp_path):
 
     directory = RunDirectory(tmp_path / "run")
     first = directory.lock()
-    assert first.held and directory.lock_path.read_text().strip() == str(os.getpid())
+    assert first.held and directory.lock_path.read_text().strip() == f"{os.getpid()} {socket.gethostname()}"
     with pytest.raises(RunDirectoryInUse, match=rf"is being trained by another process \(pid {os.getpid()}\)"):
         directory.lock()  # flock: a second open of the file conflicts, also within one process
     first.release()
     assert not first.held
+    assert directory.lock_path.read_text() == ""  # a clean release names no trainer
     directory.lock().release()  # free again
+
+
+def test_a_run_names_its_trainer_only_while_one_lives(tmp_path):
+    from mbexplore.runner.run_dir import RunDirectory
+
+    directory = RunDirectory(tmp_path / "run")
+    assert directory.trainer() is None  # no .lock yet
+    held = directory.lock()
+    assert directory.trainer() == f"pid {os.getpid()}"
+    held.release()
+    assert directory.trainer() is None
+    # kill -9 leaves the file as it was: a pid whose process has ended is no trainer.
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(ended.stdout)
+    directory.lock_path.write_text(f"{dead_pid} {socket.gethostname()}\n")
+    assert directory.trainer() is None
+    # A lock written by an earlier version (the pid alone) of a live process.
+    directory.lock_path.write_text(f"{os.getpid()}\n")
+    assert directory.trainer() == f"pid {os.getpid()}"
+    # Another host's process cannot be checked from here: it is named with its host.
+    directory.lock_path.write_text(f"{dead_pid} some-other-host\n")
+    assert directory.trainer() == f"pid {dead_pid} on some-other-host"
+    directory.lock_path.write_text("garbage\n")
+    assert directory.trainer() is None
+
+
+def test_a_run_describes_its_state_for_people(tmp_path):
+    from mbexplore.runner.run_dir import RunDirectory
+
+    directory = RunDirectory(tmp_path / "run")
+    assert directory.describe_state() == "absent"
+    directory.path.mkdir()
+    assert directory.describe_state() == "empty"
+    directory.write_status("running", env_step=4000, episodes=4)
+    # status.json says running, but no process holds the lock: stopped by --until, Ctrl-C or a crash.
+    assert directory.describe_state() == "stopped at step 4,000 (resumable)"
+    held = directory.lock()
+    assert directory.describe_state() == f"training (pid {os.getpid()})"
+    held.release()
+    directory.write_status("finished", env_step=5000, episodes=5)
+    assert directory.describe_state() == "finished"
 
 
 @pytest.mark.slow

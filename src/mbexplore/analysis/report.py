@@ -230,7 +230,7 @@ def table_html(table: MarkTable) -> str:
 def _runs_table(runs: Sequence[RunRecord]) -> str:
     rows = []
     for run in runs:
-        status = run.directory.status().get("status", "?")
+        status = run.directory.describe_state()
         steps = run.training_steps()
         total = run.total_steps_at(np.array([steps]))[0]
         episodes = run.results()["episode_reward"].size

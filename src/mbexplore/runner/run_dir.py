@@ -8,7 +8,7 @@ Layout of ``runs/<task>/<agent>/seed_<n>/``::
     model_train.csv        one row per model training
     uncertainty.csv        one row per model training: eps and the eq. 3.4 uncertainties
     tensorboard/           TensorBoard event files
-    .lock                  held (flock) by the one process training the run
+    .lock                  held (flock) by the one process training the run; holds "<pid> <host>" of it meanwhile
     evaluation.csv         written by ``mbexplore evaluate`` (its updates serialised by .evaluation.lock)
     checkpoints/
         state.pt           the latest full training state (everything a resume needs)
@@ -37,6 +37,7 @@ import json
 import os
 import secrets
 import shutil
+import socket
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -173,8 +174,9 @@ class RunLock:
 
     Held until :meth:`release` or until the holding process exits (the kernel
     drops it, also after ``kill -9``), so a lock is never left stale. The file
-    holds the holder's pid, for the message a second process gets. Where
-    ``fcntl`` does not exist (Windows) this does nothing.
+    holds the holder's pid and host name while it is held, for the message a
+    second process gets and for :meth:`RunDirectory.trainer`. Where ``fcntl``
+    does not exist (Windows) this does nothing.
     """
 
     def __init__(self, path: Path):
@@ -190,15 +192,16 @@ class RunLock:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             handle.seek(0)
-            holder = handle.read().strip() or "unknown"
+            holder = parse_lock_holder(handle.read())
             handle.close()
+            who = "unknown" if holder is None else _describe_holder(*holder)
             raise RunDirectoryInUse(
-                f"{self.path.parent} is being trained by another process (pid {holder}); "
+                f"{self.path.parent} is being trained by another process (pid {who}); "
                 "wait for it to end or stop it, then resume"
             ) from None
         handle.seek(0)
         handle.truncate()
-        handle.write(f"{os.getpid()}\n")
+        handle.write(f"{os.getpid()} {socket.gethostname()}\n")
         handle.flush()
         self._handle = handle
         return self
@@ -209,8 +212,36 @@ class RunLock:
 
     def release(self) -> None:
         if self._handle is not None:
+            # Empty the file while still holding the lock: a run left by a clean
+            # exit then names no trainer (after kill -9 the pid stays, of a dead process).
+            self._handle.seek(0)
+            self._handle.truncate()
             self._handle.close()  # closing the descriptor drops the flock
             self._handle = None
+
+
+def parse_lock_holder(text: str) -> tuple[int, str | None] | None:
+    """``"<pid> <host>"`` (or an older lock's ``"<pid>"``) -> (pid, host or None); None if empty or unreadable."""
+    fields = text.split()
+    if not fields or not fields[0].isdigit():
+        return None
+    return int(fields[0]), (fields[1] if len(fields) > 1 else None)
+
+
+def _describe_holder(pid: int, host: str | None) -> str:
+    return f"{pid}" if host in (None, socket.gethostname()) else f"{pid} on {host}"
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    except OSError:
+        return False
+    return True
 
 
 @contextlib.contextmanager
@@ -304,6 +335,38 @@ class RunDirectory:
 
     def is_finished(self) -> bool:
         return self.status().get("status") == "finished"
+
+    def trainer(self) -> str | None:
+        """Which process trains this run now, as ``"pid N"`` (``"pid N on HOST"`` for another
+        host, which this one cannot check), or None when none does.
+
+        Read from ``.lock`` without locking it, so asking never gets in the way
+        of a process starting to train. On this host a pid whose process has
+        ended (a trainer killed with ``kill -9`` leaves its pid behind) counts
+        as none.
+        """
+        try:
+            holder = parse_lock_holder(self.lock_path.read_text())
+        except OSError:
+            return None
+        if holder is None:
+            return None
+        pid, host = holder
+        if host in (None, socket.gethostname()) and not _process_alive(pid):
+            return None
+        return f"pid {_describe_holder(pid, host)}"
+
+    def describe_state(self) -> str:
+        """One phrase for people: ``finished``, ``training (pid N)``, or
+        ``stopped at step N (resumable)`` for a run no process trains (``--until``,
+        Ctrl-C, a crash or a reboot: ``status.json`` still says running)."""
+        status = self.status()
+        if status.get("status") in ("absent", "empty", "finished"):
+            return status["status"]
+        trainer = self.trainer()
+        if trainer is not None:
+            return f"training ({trainer})"
+        return f"stopped at step {int(status.get('env_step') or 0):,} (resumable)"
 
     def remove(self) -> None:
         shutil.rmtree(self.path)
