@@ -220,7 +220,8 @@ def test_uncertainty_scores_every_checkpoint_on_one_shared_dataset(trained_run, 
     task = get_task("cartpole", config.train.trial_length)
     with np.load(data_file) as data:
         obs, action = torch.as_tensor(data["obs"]), torch.as_tensor(data["action"])
-    assert int(rows[0]["dataset_size"]) == len(obs) > 0
+    # Ten trials of trial_length steps (the env reset inside a trial), not ten ~25-step episodes.
+    assert int(rows[0]["dataset_size"]) == len(obs) == 10 * config.train.trial_length
     for row in rows:
         model = build_model(config, task, torch.device("cpu"), seeded_generator(np.random.SeedSequence(1), torch.device("cpu")))
         model.load_state_dict(torch.load(trained_run / "checkpoints" / f"model_{int(row['checkpoint']):08d}.pt")["model"])
@@ -323,3 +324,106 @@ def test_d_unc_of_a_pets_run_is_one_clear_error(trained_run, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds no D_unc" in err[0], err
     assert not data_dir.exists()
+
+
+def test_random_policy_data_is_trials_of_trial_length_steps_with_resets_inside():
+    from mbexplore.analysis.uncertainty import collect_random_dataset
+
+    task = get_task("cartpole", 200)
+    data = collect_random_dataset(task, trials=3, trial_length=200, seed=5)
+    assert data["obs"].shape == (600, 4) and data["action"].shape == (600, 1) and data["next_obs"].shape == (600, 4)
+    # Random cart-pole episodes end after a few dozen steps: many resets inside the three trials,
+    # seen as rows whose obs does not continue the previous row's next_obs.
+    resets = int((np.abs(data["obs"][1:] - data["next_obs"][:-1]).max(axis=1) > 0).sum())
+    assert resets > 3
+    again = collect_random_dataset(task, trials=3, trial_length=200, seed=5)
+    for key in data:
+        np.testing.assert_array_equal(data[key], again[key])
+    other = collect_random_dataset(task, trials=3, trial_length=200, seed=6)
+    assert not np.array_equal(data["obs"], other["obs"])
+
+
+def _written_files(root):
+    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+
+
+def test_uncertainty_refuses_a_dataset_collected_as_episodes_and_writes_nothing(trained_run, tmp_path, capsys):
+    run = tmp_path / "runs" / "cartpole" / "pets" / "seed_0"
+    shutil.copytree(trained_run, run)
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    old = data_dir / "cartpole.npz"
+    np.savez(old, obs=np.zeros((5, 4), np.float32), action=np.zeros((5, 1), np.float32),
+             next_obs=np.zeros((5, 4), np.float32), task=np.asarray("cartpole"), seed=np.asarray(0),
+             trajectories=np.asarray(10))  # as mbexplore wrote them before trials
+    before = _written_files(tmp_path)
+    assert main(["uncertainty", str(run), "--data-dir", str(data_dir)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "collected by an earlier mbexplore as whole episodes" in err[0], err
+    assert _written_files(tmp_path) == before
+
+
+def test_uncertainty_with_a_data_dir_that_is_a_file_is_one_clear_error(trained_run, tmp_path, capsys):
+    run = tmp_path / "runs" / "cartpole" / "pets" / "seed_0"
+    shutil.copytree(trained_run, run)
+    (tmp_path / "data").write_text("not a folder")
+    before = _written_files(tmp_path)
+    assert main(["uncertainty", str(run), "--data-dir", str(tmp_path / "data")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a file, not a folder" in err[0], err
+    assert _written_files(tmp_path) == before
+
+
+def test_a_checkpoint_that_does_not_load_is_one_clear_error_before_anything_is_written(
+    trained_run, checkpointed_run, tmp_path, capsys
+):
+    # Two runs: the first loads, the second's checkpoints are empty files. Nothing is written for either.
+    good = tmp_path / "runs" / "cartpole" / "pets" / "seed_0"
+    shutil.copytree(trained_run, good)
+    bad = tmp_path / "runs" / "cartpole" / "pets" / "seed_1"
+    shutil.copytree(checkpointed_run, bad)
+    before = _written_files(tmp_path)
+    assert main(["uncertainty", str(good), str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mbexplore: error: cannot load the model checkpoint "), err
+    assert "model_00000200.pt" in err[0]
+    assert _written_files(tmp_path) == before  # no dataset collected, no checkpoint_uncertainty.csv
+    assert main(["evaluate", str(bad), "--episodes", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot load the model checkpoint" in err[0] and "model_00000260.pt" in err[0], err
+    assert not (bad / "evaluation.csv").exists()
+
+
+def test_d_unc_of_an_exploration_run_saved_before_its_first_collection(trained_run, tmp_path, capsys):
+    # An explore run's state before its first training holds no D_unc yet (a PETS run's state stands in).
+    source = tmp_path / "runs" / "cartpole" / "explore-random" / "seed_0"
+    shutil.copytree(trained_run, source)
+    config = (source / "config.yaml").read_text()
+    (source / "config.yaml").write_text(config.replace("agent: pets", "agent: explore-random", 1))
+    assert main(["uncertainty", str(trained_run), "--d-unc-of", str(source), "--data-dir", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds no D_unc yet" in err[0] and "continue it first" in err[0], err
+    assert not (tmp_path / "d").exists()
+
+
+def test_evaluation_overrides_may_set_the_device_but_not_inside_it():
+    from mbexplore.analysis.evaluate import evaluation_config
+    from mbexplore.analysis.runs import AnalysisError
+    from mbexplore.config import load_config
+
+    config = load_config("cartpole", "pets", preset="tiny")
+    assert evaluation_config(config, ["device=cpu", "planner.horizon=4"], None).planner.horizon == 4
+    with pytest.raises(AnalysisError, match=r"override 'device.x=1' cannot apply .*allowed: planner\.\* keys and device"):
+        evaluation_config(config, ["device.x=1"], None)
+
+
+def test_one_speed_has_one_variant_name():
+    from mbexplore.analysis.evaluate import resolve_variants
+    from mbexplore.config import load_config
+
+    task = get_task("halfcheetah", 1000)
+    assert resolve_variants(task, ["velocity_2", "velocity_2.0", "velocity_02", "default", "velocity_1e1"]) == [
+        "velocity_2", "default", "velocity_10"]
+    assert get_task("halfcheetah:velocity_4.0", 1000).name == "halfcheetah:velocity_4"
+    assert load_config("halfcheetah:velocity_4.0", "pets", preset="tiny").task == "halfcheetah:velocity_4"
+    assert load_config("halfcheetah:velocity_-1.50", "pets", preset="tiny").task == "halfcheetah:velocity_-1.5"

@@ -248,7 +248,11 @@ def load_config(
     known_tasks: list[str] | None = None,
 ) -> ExperimentConfig:
     """Assemble and validate a run configuration from its layers (see module docstring)."""
-    # "<task>:<variant>" trains on a reward variant of <task> (tasks.get_task) with <task>'s presets.
+    from mbexplore.tasks import canonical_task_name  # here: mbexplore.tasks imports this module
+
+    # "<task>:<variant>" trains on a reward variant of <task> (tasks.get_task) with <task>'s presets,
+    # named by the variant's one spelling (velocity_4.0 -> velocity_4: one run directory per reward).
+    task = canonical_task_name(task)
     base_task = task.partition(":")[0]
     if known_tasks is not None and base_task not in known_tasks:
         raise ConfigError(f"unknown task '{base_task}' (allowed: {', '.join(known_tasks)})")
@@ -278,6 +282,8 @@ def load_config(
         if not path.is_file():
             raise ConfigError(f"config file '{path}' does not exist")
         user = _load_yaml(path.read_text(), str(path))
+        if isinstance(user.get("task"), str):
+            user["task"] = canonical_task_name(user["task"])
         for key in ("task", "agent", "preset"):
             if key in user and user[key] != layers[0][key]:
                 raise ConfigError(

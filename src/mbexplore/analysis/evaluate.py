@@ -20,6 +20,7 @@ on the same start states and an evaluation repeats exactly.
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,7 +51,7 @@ def evaluation_config(config: ExperimentConfig, overrides: Sequence[str], device
     items = list(overrides)
     for item in items:
         key = item.split("=", 1)[0]
-        if key.split(".")[0] not in EVALUATION_OVERRIDE_SECTIONS:
+        if key.split(".")[0] not in EVALUATION_OVERRIDE_SECTIONS or key.startswith("device."):
             raise AnalysisError(
                 f"override '{item}' cannot apply to a checkpoint evaluation "
                 f"(allowed: planner.* keys and device; the model keeps its trained settings)"
@@ -92,7 +93,7 @@ def resolve_variants(task: Task, requested: Sequence[str]) -> list[str]:
     listed = listed_variants(task)
     variants: list[str] = []
     for name in requested or [DEFAULT_VARIANT]:
-        for item in (listed if name == "all" else [name]):
+        for item in (listed if name == "all" else [task.variant_name(name)]):
             if item != DEFAULT_VARIANT and item not in task.reward_variants:
                 patterns = list(getattr(task.reward_variants, "patterns", ()))
                 raise AnalysisError(
@@ -135,8 +136,13 @@ def load_checkpoint_model(config: ExperimentConfig, task: Task, path: Path, devi
     init = seeded_generator(np.random.SeedSequence(0), torch.device("cpu"))  # weights are replaced below
     model = build_model(config, task, device, init)
     model.normalize_disagreement = config.exploration.normalize_variance
-    checkpoint = torch.load(path, map_location=device, weights_only=True)
-    model.load_state_dict(checkpoint["model"])  # also refreshes the planning copy
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        model.load_state_dict(checkpoint["model"])  # also refreshes the planning copy
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError) as err:
+        # A truncated or foreign file, or one of a model with other settings than the run's config.
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise AnalysisError(f"cannot load the model checkpoint {path}: {first_line}") from None
     model.eval()
     return model
 

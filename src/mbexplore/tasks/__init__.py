@@ -49,6 +49,16 @@ def get_task(name: str, trial_length: int) -> Task:
         ) from None
 
 
+def canonical_task_name(name: str) -> str:
+    """``<task>:<variant>`` with the variant's one spelling (``halfcheetah:velocity_4.0`` ->
+    ``halfcheetah:velocity_4``): one run directory per reward. Unknown names are returned as
+    they are, for :func:`get_task` to refuse."""
+    base, has_variant, variant = name.partition(":")
+    if not has_variant or base not in TASKS:
+        return name
+    return f"{base}:{TASKS[base]().variant_name(variant)}"
+
+
 def _register_with_gymnasium() -> None:
     if "mbexplore/ContinuousCartPole-v0" not in gym.registry:
         gym.register(

@@ -88,6 +88,12 @@ class Task:
         """Width of ``obs_to_model_input`` applied to one observation."""
         return int(self.obs_to_model_input(torch.zeros(1, self.obs_dim)).shape[-1])
 
+    def variant_name(self, variant: str) -> str:
+        """The one spelling of a variant that names it in run directories and evaluation.csv
+        (a family of variants may accept several, e.g. ``velocity_4.0`` for ``velocity_4``)."""
+        canonical = getattr(self.reward_variants, "canonical", None)
+        return canonical(variant) if canonical is not None else variant
+
     def reward(self, variant: str | None = None) -> RewardFn:
         """The reward to plan with: the task's own, or a named transfer variant."""
         if variant is None or variant == "default":
@@ -107,6 +113,7 @@ class Task:
         """
         if variant is None or variant == "default":
             return self
+        variant = self.variant_name(variant)
         reward_fn = self.reward(variant)
         if self.make_variant_env is None:
             raise KeyError(f"task {self.name} cannot train on its reward variant '{variant}' (no environment for it)")

@@ -77,6 +77,13 @@ class VelocityVariants(Mapping[str, RewardFn]):
     def __iter__(self) -> Iterator[str]:
         return iter(f"velocity_{v:g}" for v in THESIS_TARGET_VELOCITIES)
 
+    @staticmethod
+    def canonical(name: str) -> str:
+        """One spelling per speed (``velocity_4.0``, ``velocity_04`` -> ``velocity_4``), so one reward
+        is never evaluated or stored under two names; other names are returned as they are."""
+        target = parse_velocity_variant(name)
+        return name if target is None else f"velocity_{target:g}"
+
     def __len__(self) -> int:
         return len(THESIS_TARGET_VELOCITIES)
 
