@@ -315,5 +315,6 @@ def _score_checkpoints(
     for run in runs:
         write_csv(run.path / file_name, CHECKPOINT_UNCERTAINTY_COLUMNS, written[run.path])
         if report is not None:
-            report(f"{run.label}: {len(written[run.path])} checkpoints -> {run.path / file_name}")
+            count = len(written[run.path])
+            report(f"{run.label}: {count} checkpoint{'' if count == 1 else 's'} -> {run.path / file_name}")
     return written
