@@ -339,6 +339,80 @@ def test_an_existing_run_with_another_config_is_kept_with_a_warning(tmp_path):
     assert "horizon: 7\n" in (run / "config.yaml").read_text()
 
 
+def test_a_longer_steps_extends_existing_runs_and_a_shorter_one_is_warned_about(tmp_path):
+    run = tmp_path / "cartpole" / "pets" / "seed_0"
+    start_run(load_config("cartpole", "pets", preset="tiny", overrides=["train.num_steps=400"]), run)
+    RunDirectory(run).write_status("finished", env_step=400, episodes=8)
+    warnings = []
+    (job,) = plan_sweep(["cartpole"], ["pets"], [0], tmp_path, preset="tiny", steps=600, warn=warnings.append)
+    assert job.num_steps == 600 and warnings == [f"{run}: extending the run from 400 to 600 steps (the sweep's train.num_steps)"]
+    table = ProgressTable([job], stream=io.StringIO(), started_at=0.0)
+    assert table.rows[job.run_dir].state == "queued"  # finished at 400, but the sweep goes on to 600
+    table.poll()
+    assert "400/600" in table.lines()[1]
+    warnings.clear()
+    (job,) = plan_sweep(["cartpole"], ["pets"], [0], tmp_path, preset="tiny", steps=300, warn=warnings.append)
+    # Shorter: the run keeps its own length (and the table says so), with a warning.
+    assert job.num_steps == 400 and len(warnings) == 1 and "train.num_steps" in warnings[0]
+    table = ProgressTable([job], stream=io.StringIO(), started_at=0.0)
+    assert table.rows[job.run_dir].state == "skipped" and "400/400" in table.lines()[1]
+    assert "num_steps: 400\n" in (run / "config.yaml").read_text()
+
+
+@pytest.mark.slow
+def test_a_sweep_with_a_longer_steps_continues_a_finished_run_as_one_run(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(out), "--workers", "1",
+            "--preset", "tiny", *FAST]
+    assert run_cli(*args, "--steps", "210").returncode == 0
+    run = out / "cartpole" / "pets" / "seed_0"
+    before = (run / "results.csv").read_text()
+    longer = run_cli(*args, "--steps", "260")
+    assert longer.returncode == 0, longer.stderr
+    assert "extending the run from 210 to 260 steps" in longer.stderr
+    assert status(run)["status"] == "finished" and status(run)["env_step"] == 260
+    assert "num_steps: 260\n" in (run / "config.yaml").read_text()
+    assert (run / "results.csv").read_text().startswith(before)
+    assert "1 finished" in longer.stdout
+
+
+def test_a_folder_holding_only_a_lock_is_a_run_to_start(tmp_path):
+    run = tmp_path / "cartpole" / "pets" / "seed_0"
+    run.mkdir(parents=True)
+    (run / ".lock").write_text("")  # a run killed right after creating its folder
+    (job,) = plan_sweep(["cartpole"], ["pets"], [0], tmp_path, preset="tiny")
+    assert job.run_dir == str(run)
+
+
+def test_sweep_paths_that_are_files_are_one_clear_error(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    assert main(["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(tmp_path / "file"),
+                 "--preset", "tiny"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and "is a file, not a folder" in err[0]
+    root = tmp_path / "root"
+    (root / "cartpole").mkdir(parents=True)
+    (root / "cartpole" / "pets").write_text("x")
+    assert main(["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(root),
+                 "--preset", "tiny"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a run path" in err[0] and "pets is a file, not a folder" in err[0]
+    assert sorted(p.name for p in root.rglob("*")) == ["cartpole", "pets"]
+
+
+def test_the_rate_stays_known_between_the_sparse_progress_of_long_episodes(tmp_path):
+    (job,) = plan_sweep(["cartpole"], ["pets"], [0], tmp_path, preset="tiny", steps=5000)
+    row = ProgressTable([job], stream=io.StringIO(), started_at=0.0).rows[job.run_dir]
+    row.env_step = 0
+    row.record(0.0, 0)
+    row.env_step = 1000
+    row.record(1000.0, 1000)  # a 1,000-step episode ended
+    assert row.seconds_per_step(1899.0) == pytest.approx(1.899)
+    # Past the window the newest old-enough sample is the current step itself: anchored before it.
+    assert row.seconds_per_step(1901.0) == pytest.approx(1.901)
+    assert row.seconds_per_step(3000.0) == pytest.approx(3.0)  # no progress since: slower
+
+
 @pytest.mark.slow
 def test_ray_backend_without_an_address_starts_and_stops_a_private_loopback_instance(tmp_path, monkeypatch):
     pytest.importorskip("ray")

@@ -88,7 +88,8 @@ def test_until_pauses_between_checkpoints_and_resume_redoes_nothing(cli, tmp_pat
                                                                 "episodes": len(_rows(paused))}
     status_before = (paused / "status.json").read_text()
     for refused, fragment in [(["--until", "257"], "--until 257 is not past the step the run has reached (257)"),
-                              (["--agent", "explore-random", "--preset", "tiny"], "--agent, --preset cannot be combined with --resume")]:
+                              (["--agent", "explore-random", "--preset", "tiny"], "--agent, --preset cannot be combined with --resume"),
+                              (["--out", str(tmp_path / "elsewhere")], "--out cannot be combined with --resume")]:
         result = cli("train", "--resume", str(paused), *refused)
         assert result.returncode == 2 and fragment in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert (paused / "status.json").read_text() == status_before

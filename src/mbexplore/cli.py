@@ -128,6 +128,7 @@ def cmd_train(args) -> int:
                 ("--seed", isinstance(args.resume, str) and args.seed != 0),
                 ("--preset", args.preset != "thesis"), ("--config", args.config_file is not None),
                 ("--device", args.device is not None), ("--overwrite", args.overwrite),
+                ("--out", isinstance(args.resume, str) and args.out is not None),
             ] if given]
             if ignored:
                 return _fail(f"{', '.join(ignored)} cannot be combined with --resume: a resumed run keeps its "

@@ -5,7 +5,9 @@ where it stopped: finished runs are skipped (``status.json``), unfinished ones
 resume from their last checkpoint (:func:`mbexplore.runner.api.resume_run`,
 which reproduces the uninterrupted run exactly), missing ones start. A run
 that exists keeps its own ``config.yaml``; the sweep warns when it differs
-from what the sweep would have started.
+from what the sweep would have started, except that a longer
+``train.num_steps`` (``--steps``) extends the run, as ``train --resume --steps``
+does, finished runs included.
 
 Two backends run the cells:
 
@@ -64,9 +66,10 @@ class SweepJob:
 def reached_stop(directory: RunDirectory, job: SweepJob) -> bool:
     """Finished, or paused at (or past) the sweep's ``--until`` step: nothing for this sweep to do."""
     status = directory.status()
-    if status.get("status") == "finished":
-        return True
-    return job.until is not None and int(status.get("env_step") or 0) >= job.until
+    reached = int(status.get("env_step") or 0)
+    if status.get("status") == "finished" and reached >= job.num_steps:
+        return True  # (a finished run that the sweep extends has further to go)
+    return job.until is not None and reached >= job.until
 
 
 def available_cores() -> int:
@@ -98,7 +101,7 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
         status = directory.status()
         return {"outcome": "skipped", "env_step": status.get("env_step"), "episodes": status.get("episodes")}
     if directory.config_path.is_file():
-        run = resume_run(directory.path)
+        run = resume_run(directory.path, num_steps=job.num_steps)  # the run's own length, or the sweep's longer one
         outcome, resumed_at = "resumed", run.env_step
     else:
         run = start_run(validate(job.config), directory.path)
@@ -185,6 +188,7 @@ def plan_sweep(
         if agent not in AGENTS:
             raise AnalysisError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
     root = Path(out).resolve()
+    _require_folder(root, "--out")
     extra = ([f"train.num_steps={steps}"] if steps is not None else []) + list(overrides)
     jobs = []
     for task in dict.fromkeys(tasks):
@@ -196,25 +200,44 @@ def plan_sweep(
                 except ConfigError as err:
                     raise AnalysisError(str(err)) from None
                 run_dir = root / task / agent / f"seed_{seed}"
-                _check_existing(run_dir, config, warn)
-                jobs.append(SweepJob(task, agent, seed, str(run_dir), config.model_dump(mode="json"), threads, until))
+                for folder in (root / task, root / task / agent, run_dir):
+                    _require_folder(folder, "a run path")
+                job_config = _check_existing(run_dir, config, warn)
+                jobs.append(SweepJob(task, agent, seed, str(run_dir), job_config, threads, until))
     return jobs
 
 
-def _check_existing(run_dir: Path, config: ExperimentConfig, warn: Callable[[str], None] | None) -> None:
+def _require_folder(path: Path, what: str) -> None:
+    if path.exists() and not path.is_dir():
+        raise AnalysisError(f"{what} {path} is a file, not a folder; remove it or choose another --out")
+
+
+def _check_existing(run_dir: Path, config: ExperimentConfig, warn: Callable[[str], None] | None) -> dict:
+    """The config the cell's job runs with (JSON-ready): the sweep's for a new run; for an existing
+    one its own ``config.yaml``, whose ``train.num_steps`` a longer one of the sweep's extends."""
     directory = RunDirectory(run_dir)
     if directory.config_path.is_file():
         try:
             existing = load_run_config(directory.config_path)
         except ConfigError as err:
             raise AnalysisError(f"{directory.config_path}: {err}") from None
+        effective = existing.model_dump(mode="json")
         differs = config_differences(existing, config)
+        if "train.num_steps" in differs and config.train.num_steps > existing.train.num_steps:
+            differs.remove("train.num_steps")
+            effective["train"]["num_steps"] = config.train.num_steps
+            if warn is not None:
+                warn(f"{run_dir}: extending the run from {existing.train.num_steps:,} to "
+                     f"{config.train.num_steps:,} steps (the sweep's train.num_steps)")
         if differs and warn is not None:
             state = "finished" if directory.is_finished() else "unfinished"
             warn(f"{run_dir}: the {state} run there keeps its own config.yaml, which differs from the sweep's in "
                  f"{', '.join(differs)}")
-    elif run_dir.is_dir() and any(run_dir.iterdir()):
+        return effective
+    # A lone .lock is what a run killed right after creating its folder leaves (start_run accepts it).
+    if run_dir.is_dir() and any(p.name != ".lock" for p in run_dir.iterdir()):
         raise AnalysisError(f"{run_dir} holds files but no run (no config.yaml); remove them or choose another --out")
+    return config.model_dump(mode="json")
 
 
 # ----------------------------------------------------------------------------- progress
@@ -270,7 +293,9 @@ class RunProgress:
         """
         if not self.samples:
             return None
-        older = [i for i, (t, _) in enumerate(self.samples) if t <= now - window]
+        # Anchored on a sample before the current step: on a preset that logs every 1,000
+        # steps the newest old-enough sample is often the current step itself.
+        older = [i for i, (t, step) in enumerate(self.samples) if t <= now - window and step < self.env_step]
         anchor = older[-1] if older else 0
         del self.samples[:anchor]  # nothing before the anchor is needed again
         t0, step0 = self.samples[0]
