@@ -150,16 +150,53 @@ def test_plot_command_writes_png_and_pdf(run_root, tmp_path, capsys):
         (["plot", "{missing}", "--out", "{out}"], "does not exist"),
         (["plot", "{root}", "--out", "{out}", "--reference-dir", "{missing}"], "reference dir"),
         (["plot", "{empty}", "--out", "{out}"], "no run directories under"),
+        (["plot", "{root}", "--out", "{out}", "--smooth", "inf"], "--smooth must be a number >= 0 (got inf)"),
+        (["plot", "{root}", "--out", "{out}", "--smooth", "nan"], "--smooth must be a number >= 0 (got nan)"),
+        (["plot", "{root}", "--out", "{afile}/figs"], "is a file, not a folder"),
+        (["report", "{root}", "--out", "{afile}/r.html"], "is a file, not a folder"),
     ],
 )
 def test_plot_bad_input_is_one_line_and_writes_nothing(run_root, tmp_path, capsys, args, fragment):
     (tmp_path / "empty").mkdir()
+    (tmp_path / "afile").write_text("x")
     values = {"missing": str(tmp_path / "nope"), "out": str(tmp_path / "figs"), "root": str(run_root),
-              "empty": str(tmp_path / "empty")}
+              "empty": str(tmp_path / "empty"), "afile": str(tmp_path / "afile")}
     assert main([a.format(**values) for a in args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and fragment in err[0]
+    assert len(err) == 1 and fragment in err[0], err
+    assert not (tmp_path / "figs").exists() and (tmp_path / "afile").read_text() == "x"
+
+
+def test_a_root_holding_one_run_twice_is_refused_rather_than_averaged_as_two_seeds(run_root, tmp_path, capsys):
+    import shutil
+
+    outer = tmp_path / "outer"
+    shutil.copytree(run_root, outer / "first")
+    shutil.copytree(run_root, outer / "second")
+    assert main(["plot", str(outer), "--out", str(tmp_path / "figs")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds two runs of cartpole/explore-random/seed_0" in err[0], err
     assert not (tmp_path / "figs").exists()
+
+
+def test_a_folder_with_results_but_no_config_is_named_in_a_warning(run_root, capsys):
+    (run_root / "cartpole" / "pets" / "seed_0" / "config.yaml").unlink()
+    runs = discover_runs(run_root)
+    assert len(runs) == sum(len(s) for s in SEEDS.values()) - 1
+    assert "seed_0: results.csv but no config.yaml" in capsys.readouterr().err
+
+
+def test_transfer_bars_compare_seeds_at_one_checkpoint(run_root):
+    # One pets seed evaluated v2 again at a later checkpoint: the others lack it, so the bar stays at
+    # the latest checkpoint every seed has instead of mixing checkpoints.
+    seed = SEEDS["pets"][0]
+    with open(run_root / "cartpole" / "pets" / f"seed_{seed}" / "evaluation.csv", "a") as handle:
+        handle.write("2000,v2,0,-999.0,7\n")
+    transfer = figures_by_kind(make_figures(discover_runs(run_root), "train", None))["transfer"]
+    v2_pets = next(b for b in transfer.bars if b.group == "v2" and b.label == "pets")
+    expected = np.mean([np.mean([evaluation_return("pets", s, 1400, "v2", e) for e in range(2)]) for s in SEEDS["pets"]])
+    assert v2_pets.mean == pytest.approx(expected) and v2_pets.num_seeds == len(SEEDS["pets"])
+    assert "(checkpoint 1,400)" in transfer.figure.axes[0].get_title()
 
 
 def test_plot_rejects_an_unknown_axis(run_root, tmp_path, capsys):

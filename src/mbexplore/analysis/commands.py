@@ -12,6 +12,8 @@ nothing written.
 
 from __future__ import annotations
 
+import math
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -185,6 +187,7 @@ def cmd_plot(args) -> int:
         out = Path(args.out)
         if out.exists() and not out.is_dir():
             raise AnalysisError(f"--out {out} is a file; give a folder for the figures")
+        _check_writable_location(out, "--out")
         reference = _reference(args)
         _check_smooth(args)
         runs = discover_runs(args.root)
@@ -193,10 +196,13 @@ def cmd_plot(args) -> int:
     figures = make_figures(runs, args.x, reference, smoothing=args.smooth)
     if not figures:
         return _fail(f"the runs under {args.root} have no data to plot yet (no finished episode)")
-    out.mkdir(parents=True, exist_ok=True)
-    for figure in figures:
-        figure.save(out)
-        _say(args, f"wrote {out / figure.name}.png and .pdf")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for figure in figures:
+            figure.save(out)
+            _say(args, f"wrote {out / figure.name}.png and .pdf")
+    except OSError as err:  # e.g. the disk filled up: each figure is written whole or not at all
+        return _fail(f"cannot write the figures to {out}: {err}")
     return 0
 
 
@@ -206,8 +212,20 @@ def _add_smooth_option(parser) -> None:
 
 
 def _check_smooth(args) -> None:
-    if args.smooth < 0:
-        raise AnalysisError(f"--smooth must be >= 0 (got {args.smooth})")
+    if not (math.isfinite(args.smooth) and args.smooth >= 0):
+        raise AnalysisError(f"--smooth must be a number >= 0 (got {args.smooth})")
+
+
+def _check_writable_location(path: Path, flag: str) -> None:
+    """The nearest existing folder at or above ``path`` is a writable folder, checked before any
+    work, so that writing the results cannot fail after it."""
+    for place in (path, *path.parents):
+        if place.exists():
+            if not place.is_dir():
+                raise AnalysisError(f"{flag} {path}: {place} is a file, not a folder")
+            if not os.access(place, os.W_OK):
+                raise AnalysisError(f"{flag} {path}: the folder {place} is not writable")
+            return
 
 
 def _report_command(args) -> str:
@@ -230,6 +248,7 @@ def cmd_report(args) -> int:
         out = Path(args.out)
         if out.is_dir():
             raise AnalysisError(f"--out {out} is a folder; give a file name such as report.html")
+        _check_writable_location(out.parent, "--out")
         reference = _reference(args)
         _check_smooth(args)
         runs = discover_runs(args.root)
@@ -238,7 +257,10 @@ def cmd_report(args) -> int:
     command = _report_command(args)
     report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference,
                           smoothing=args.smooth)
-    write_report(report, out)
+    try:
+        write_report(report, out)
+    except OSError as err:
+        return _fail(f"cannot write the report to {out}: {err}")
     _say(args, f"wrote {out} ({len(report.figures)} figures, {len(runs)} runs)")
     return 0
 

@@ -288,6 +288,9 @@ def plot_epsilon(
     if reference is not None:
         for agent in agents:
             _add_reference_curve(ax, result, agent, reference.epsilon(task, agent), x_max, interpolate=False)
+        if x_axis == "total" and any(c.reference for c in result.curves):
+            ax.annotate("thesis curves: training steps (its D_unc steps were not logged)",
+                        xy=(0.01, 0.01), xycoords="axes fraction", fontsize="x-small", alpha=0.7)
     ax.set_ylim(-0.03, 1.03)
     _finish_legend(ax)
     return result
@@ -369,13 +372,14 @@ def plot_checkpoint_evaluation(
 ) -> PlotResult | None:
     """Grouped bars: per checkpoint, each agent's evaluation return (no exploration) over seeds."""
     values: dict[str, dict[str, list[float]]] = {}
-    totals: dict[int, list[float]] = {}
+    totals: dict[int, dict[str, list[float]]] = {}  # step -> agent -> each seed's interactions by then
     for agent, runs in runs_by_agent.items():
         for run in runs:
             for (step, variant), mean in _evaluation_means(run).items():
                 if variant == DEFAULT_VARIANT:
                     values.setdefault(agent, {}).setdefault(str(step), []).append(mean)
-                    totals.setdefault(step, []).append(float(run.total_steps_at(np.array([step]))[0]))
+                    totals.setdefault(step, {}).setdefault(agent, []).append(
+                        float(run.total_steps_at(np.array([step]))[0]))
     if not values:
         return None
     steps = sorted(totals)
@@ -388,8 +392,12 @@ def plot_checkpoint_evaluation(
     result.bars = _bars_from(values, groups, agents)
     _draw_bars(ax, groups, result.bars, agents, {a: len(r) for a, r in runs_by_agent.items()})
     if x_axis == "total":
-        ax.set_xticklabels([f"{s}\n({np.mean(totals[s]):.0f} in all)" for s in steps])
-        ax.set_xlabel("checkpoint: training steps (all environment steps)")
+        # Per agent: PETS collects no D_unc, so its total is its training steps.
+        ax.set_xticklabels([
+            str(s) + "".join(f"\n{agent}: {np.mean(totals[s][agent]):,.0f}" for agent in agents if agent in totals[s])
+            for s in steps
+        ])
+        ax.set_xlabel("checkpoint: training steps (below: all environment steps, mean over seeds)")
     else:
         ax.set_xticklabels(groups)
     _finish_legend(ax)
@@ -403,21 +411,32 @@ def _natural_key(name: str) -> list:
 
 
 def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotResult | None:
-    """Grouped bars: per reward variant, each agent's return with its last evaluated checkpoint."""
+    """Grouped bars: per reward variant, each agent's return at the latest checkpoint that every
+    seed evaluated on that variant has (seeds are not averaged across checkpoints; a seed
+    without it is left out, and the bar says how many seeds it holds)."""
     values: dict[str, dict[str, list[float]]] = {}
+    steps_used: set[int] = set()
     for agent, runs in runs_by_agent.items():
+        by_variant: dict[str, list[dict[int, float]]] = {}
         for run in runs:
-            latest: dict[str, tuple[int, float]] = {}
+            per_run: dict[str, dict[int, float]] = {}
             for (step, variant), mean in _evaluation_means(run).items():
-                if variant != DEFAULT_VARIANT and step >= latest.get(variant, (-1, 0.0))[0]:
-                    latest[variant] = (step, mean)
-            for variant, (_, mean) in latest.items():
-                values.setdefault(agent, {}).setdefault(variant, []).append(mean)
+                if variant != DEFAULT_VARIANT:
+                    per_run.setdefault(variant, {})[step] = mean
+            for variant, means in per_run.items():
+                by_variant.setdefault(variant, []).append(means)
+        for variant, seeds in by_variant.items():
+            common = set.intersection(*(set(means) for means in seeds))
+            step = max(common) if common else max(max(means) for means in seeds)
+            steps_used.add(step)
+            chosen = [means[step] for means in seeds if step in means]
+            values.setdefault(agent, {})[variant] = chosen
     if not values:
         return None
     groups = sorted({v for per_agent in values.values() for v in per_agent}, key=_natural_key)
     agents = agent_order(values)
-    figure = _new_figure(f"{task}: transfer to other rewards (last evaluated checkpoint)",
+    at = f"checkpoint {next(iter(steps_used)):,}" if len(steps_used) == 1 else "latest checkpoint every seed has"
+    figure = _new_figure(f"{task}: transfer to other rewards ({at})",
                          "reward variant", "evaluation return (mean ± std over seeds)")
     ax = figure.axes[0]
     result = PlotResult(f"{task}_transfer", task, "transfer", figure)

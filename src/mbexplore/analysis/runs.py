@@ -176,9 +176,22 @@ def discover_runs(root: str | Path) -> list[RunRecord]:
             runs.append(load_run(config_path.parent))
         except AnalysisError as err:
             print(f"mbexplore: warning: skipping {err}", file=sys.stderr)
+    for results_path in sorted(root.rglob("results.csv")):
+        relative = results_path.relative_to(root).parts
+        if not (results_path.parent / "config.yaml").is_file() and not any(p.startswith((".", "_")) for p in relative[:-1]):
+            print(f"mbexplore: warning: skipping {results_path.parent}: results.csv but no config.yaml", file=sys.stderr)
     if not runs:
         raise AnalysisError(f"no run directories under '{root}' (a run directory holds config.yaml and results.csv)")
-    return sorted(runs, key=lambda r: (r.task, r.agent, r.seed, str(r.path)))
+    runs.sort(key=lambda r: (r.task, r.agent, r.seed, str(r.path)))
+    # Two runs of one task, agent and seed (two sweeps' roots under one folder) would be
+    # averaged as if they were two seeds.
+    for first, second in zip(runs, runs[1:]):
+        if (first.task, first.agent, first.seed) == (second.task, second.agent, second.seed):
+            raise AnalysisError(
+                f"'{root}' holds two runs of {first.task}/{first.agent}/seed_{first.seed} ({first.path} and "
+                f"{second.path}); give the root of one sweep, whose runs are one per task, agent and seed"
+            )
+    return runs
 
 
 def group_runs(runs: Sequence[RunRecord]) -> dict[str, dict[str, list[RunRecord]]]:
