@@ -220,6 +220,20 @@ def test_sweep_bad_input_starts_nothing(tmp_path, capsys, args, fragment):
     assert not out.exists()
 
 
+def test_more_workers_than_cores_is_warned_about(tmp_path, capsys, monkeypatch):
+    from mbexplore.analysis import sweep
+
+    monkeypatch.setattr(sweep, "available_cores", lambda: 2)
+    run = tmp_path / "cartpole" / "pets" / "seed_0"
+    start_run(load_config("cartpole", "pets", preset="tiny", overrides=["train.num_steps=210"]), run)
+    RunDirectory(run).write_status("finished", env_step=210, episodes=5)  # nothing to run
+    assert main(["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(tmp_path),
+                 "--preset", "tiny", "--steps", "210", "--workers", "3", "--refresh", "0.1"]) == 0
+    captured = capsys.readouterr()
+    assert "mbexplore: warning: --workers 3 on 2 cores: the runs share cores" in captured.err
+    assert "1 skipped" in captured.out
+
+
 def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):
     stray = tmp_path / "sweep" / "cartpole" / "pets" / "seed_0"
     stray.mkdir(parents=True)

@@ -139,7 +139,11 @@ def cmd_sweep(args) -> int:
             workers = args.workers if args.workers is not None else sweep.default_workers()
             if workers < 1:
                 raise AnalysisError(f"--workers must be >= 1 (got {workers})")
-            threads = max(1, sweep.available_cores() // workers)
+            cores = sweep.available_cores()
+            threads = max(1, cores // workers)
+            if workers > cores:
+                print(f"mbexplore: warning: --workers {workers} on {cores} core{'s' if cores != 1 else ''}: "
+                      "the runs share cores and each goes slower (results are unchanged)", file=sys.stderr)
         else:
             if args.workers is not None:
                 raise AnalysisError("--workers applies to --backend local (Ray places runs by --cpus-per-run and --gpus-per-run)")
