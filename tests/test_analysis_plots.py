@@ -41,7 +41,7 @@ def test_training_return_is_mean_and_std_over_seeds_with_thesis_curves(run_root,
     ax = result.axes
     assert ax.get_xlabel() == "training environment steps" and ax.get_ylabel() == "episode return"
     labels = [line.get_label() for line in ax.get_lines()]
-    assert labels == ["pets", "explore-random", "thesis: pets", "thesis: explore-random"]
+    assert labels == ["pets (4 seeds)", "explore-random (3 seeds)", "thesis: pets", "thesis: explore-random"]
     assert [line.get_linestyle() for line in ax.get_lines()] == ["-", "-", "--", "--"]
 
     # Independently: each seed's (episode end, return) interpolated on the curve's grid.
@@ -66,7 +66,7 @@ def test_training_return_is_mean_and_std_over_seeds_with_thesis_curves(run_root,
     assert thesis.x[0] == min(first_ends) and thesis.x[-1] == 1400  # every thesis seed ran past our 1,400
 
     smoothed = plot_training_return("cartpole", by_agent, "train", None, smoothing=3.0)
-    assert [line.get_label() for line in smoothed.axes.get_lines()] == ["pets", "explore-random"]
+    assert [line.get_label() for line in smoothed.axes.get_lines()] == ["pets (4 seeds)", "explore-random (3 seeds)"]
     raw, smooth = pets.mean, smoothed.curves[0].mean
     assert np.abs(np.diff(smooth)).max() < np.abs(np.diff(raw)).max()  # the Gaussian filter smooths
 

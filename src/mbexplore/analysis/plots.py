@@ -186,7 +186,9 @@ def _draw_curve(ax, curve: Curve, color: str) -> None:
     if curve.reference:
         ax.plot(curve.x, curve.mean, linestyle="--", color=color, linewidth=1.2, label=curve.label)
         return
-    ax.plot(curve.x, curve.mean, color=color, linewidth=1.8, label=curve.label)
+    # The legend says how many seeds a curve averages (a seed without data yet drops out).
+    seeds = f"{curve.num_seeds} seed{'s' if curve.num_seeds != 1 else ''}"
+    ax.plot(curve.x, curve.mean, color=color, linewidth=1.8, label=f"{curve.label} ({seeds})")
     if curve.num_seeds > 1:
         low = curve.mean - curve.std if curve.low is None else curve.low
         high = curve.mean + curve.std if curve.high is None else curve.high
