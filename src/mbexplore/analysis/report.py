@@ -69,6 +69,8 @@ def score_at(x: np.ndarray, returns: np.ndarray, step: float, window: float) -> 
 
 
 def interquartile_mean(values: np.ndarray) -> float:
+    """The mean of the middle half: a quarter cut from each end, rounded down (scipy's trim_mean),
+    so with fewer than 4 seeds nothing is cut and the IQM is the mean."""
     return float(trim_mean(np.asarray(values, float), 0.25))
 
 
@@ -276,7 +278,8 @@ def build_report(
         f'<p class="note">Made {time.strftime("%Y-%m-%d %H:%M:%S")} by</p><pre class="command">{html.escape(command)}</pre>',
         '<p class="note">Returns at a mark: per seed, the mean return of the episodes that ended in the window '
         "before it (10% of the mark, at least ten trials; cart-pole the last 200 steps), then over seeds the mean ± "
-        "std and the interquartile mean with a 95% bootstrap interval over seeds. Marks are the thesis's, whose "
+        "std and the interquartile mean with a 95% bootstrap interval over seeds (the IQM cuts a quarter of the "
+        "seeds from each end, rounded down: with fewer than 4 seeds it is the mean). Marks are the thesis's, whose "
         "step count starts after the initial random trial: the training step shown adds that trial. "
         + ("The thesis columns are its own runs at the same marks." if reference is not None else "")
         + "</p>",
