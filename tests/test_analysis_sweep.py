@@ -234,6 +234,29 @@ def test_more_workers_than_cores_is_warned_about(tmp_path, capsys, monkeypatch):
     assert "1 skipped" in captured.out
 
 
+def _seed_1_dies_the_others_report(job, connection):
+    """A run process body for the test below (module level: spawned processes import it)."""
+    if job.seed == 1:
+        os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer ends a process
+    if job.seed == 2:
+        os._exit(3)  # ends without a word, not killed
+    connection.send(("outcome", {"outcome": "started", "finished": True, "env_step": 210, "last_return": 9.5}))
+    connection.close()
+
+
+def test_a_run_process_that_dies_fails_its_own_run_only(tmp_path):
+    from mbexplore.analysis.sweep import run_job_in_process, run_local
+
+    jobs = plan_sweep(["cartpole"], ["pets"], [0, 1, 2, 3], tmp_path, preset="tiny", steps=210)
+    table = ProgressTable(jobs, stream=io.StringIO(), started_at=0.0)
+    run_local(jobs, 2, table, refresh=0.1, target=_seed_1_dies_the_others_report)
+    states = {row.job.seed: (row.state, row.error) for row in table.rows.values()}
+    assert states[0] == states[3] == ("finished", None)
+    assert states[1][0] == "failed" and "ended without a result (killed by signal SIGKILL: e.g. out of memory)" in states[1][1]
+    assert states[2][0] == "failed" and "ended without a result (exit code 3); run the sweep again" in states[2][1]
+    assert run_job_in_process.__name__ == "run_job_in_process"  # the default body
+
+
 def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):
     stray = tmp_path / "sweep" / "cartpole" / "pets" / "seed_0"
     stray.mkdir(parents=True)

@@ -11,8 +11,9 @@ does, finished runs included.
 
 Two backends run the cells:
 
-* ``local``: a :class:`concurrent.futures.ProcessPoolExecutor` (spawn context),
-  ``workers`` runs at a time, each with ``cores // workers`` torch threads;
+* ``local``: every run in its own spawned process, ``workers`` at a time,
+  each with ``cores // workers`` torch threads (a process that dies fails
+  its own run only);
 * ``ray``: every run a Ray task with ``num_cpus`` / ``num_gpus``; a task that
   fails (a lost node, an exception) is retried by Ray and resumes from its
   checkpoint, so the run root must be on storage every node sees. Without an
@@ -24,10 +25,12 @@ read from each run's ``status.json`` and ``results.csv``.
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import multiprocessing
+import multiprocessing.connection
 import os
+import pickle
+import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -429,47 +432,107 @@ def _one_line(error: BaseException) -> str:
 # ----------------------------------------------------------------------------- backends
 
 
-def run_local(jobs: Sequence[SweepJob], workers: int, table: ProgressTable, refresh: float = 2.0) -> None:
-    """Every job in a spawn-context process pool of ``workers`` processes."""
-    pending_jobs = [j for j in jobs if table.rows[j.run_dir].state != "skipped"]
-    if not pending_jobs:
+def run_job_in_process(job: SweepJob, connection) -> None:
+    """A run's own process: one job, and its outcome (or its exception) sent back through the pipe."""
+    try:
+        result = ("outcome", execute_job(job))
+    except BaseException as error:  # noqa: BLE001 - reported to the sweep, as one line
+        result = ("error", _picklable(error))
+    try:
+        connection.send(result)
+    finally:
+        connection.close()
+
+
+def _picklable(error: BaseException) -> BaseException:
+    try:
+        pickle.dumps(error)
+        return error
+    except Exception:  # noqa: BLE001 - e.g. an exception holding a lock or an open file
+        return RuntimeError(f"{type(error).__name__}: {error}")
+
+
+def run_local(
+    jobs: Sequence[SweepJob],
+    workers: int,
+    table: ProgressTable,
+    refresh: float = 2.0,
+    target: Callable[[SweepJob, Any], None] = run_job_in_process,
+) -> None:
+    """Every job in its own spawned process, ``workers`` at a time.
+
+    One process per run, not a pool: a process that dies without a word
+    (the kernel's out-of-memory killer, a crash in native code) fails its own
+    run only; in a ``ProcessPoolExecutor`` it would break the pool and fail
+    every run in flight. ``target`` is the process body (tests replace it).
+    """
+    queue = [j for j in jobs if table.rows[j.run_dir].state != "skipped"]
+    if not queue:
         table.draw()
         return
     context = multiprocessing.get_context("spawn")
-    executor = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    running: dict[Any, list] = {}  # process -> [job, receiving end, result or None]
     try:
-        futures = {executor.submit(execute_job, job): job for job in pending_jobs}
-        waiting = set(futures)
-        while waiting:
-            done, waiting = concurrent.futures.wait(waiting, timeout=refresh)
-            for future in done:
-                error = future.exception()
-                table.finish(futures[future], None if error else future.result(), error)
+        while queue or running:
+            while queue and len(running) < workers:
+                job = queue.pop(0)
+                receiver, sender = context.Pipe(duplex=False)
+                process = context.Process(target=target, args=(job, sender), name=f"mbexplore {job.label}")
+                process.start()
+                sender.close()  # the child holds its own end: EOF here when it is gone
+                running[process] = [job, receiver, None]
+            ready = multiprocessing.connection.wait(
+                [p.sentinel for p in running] + [entry[1] for entry in running.values()], timeout=refresh)
+            for process, entry in running.items():
+                if entry[2] is None and entry[1] in ready:
+                    try:
+                        entry[2] = entry[1].recv()
+                    except (EOFError, OSError):
+                        entry[2] = False  # the process ended without sending: see below
+            for process in [p for p in running if p.exitcode is not None]:
+                job, receiver, result = running.pop(process)
+                if result is None and receiver.poll():
+                    try:
+                        result = receiver.recv()
+                    except (EOFError, OSError):
+                        result = None
+                receiver.close()
+                process.join()
+                table.finish(job, *_outcome_of(process, result))
             table.poll()
             table.draw()
     except BaseException:
         # Interrupted (Ctrl-C, or SIGTERM via the CLI): the runs in flight stop
         # too, rather than training on unsupervised; each resumes from its last
         # saved state (written after every model training) when the sweep is run again.
-        _stop_workers(executor)
-        executor.shutdown(wait=True, cancel_futures=True)
+        _stop_processes(list(running))
         raise
-    executor.shutdown(wait=True)
     table.draw()
 
 
-def _stop_workers(executor: concurrent.futures.ProcessPoolExecutor, timeout: float = 30.0) -> None:
-    """Terminate the pool's worker processes now and wait for them to end."""
-    terminate = getattr(executor, "terminate_workers", None)  # public from Python 3.14
-    if terminate is not None:
-        terminate()
-        return
-    processes = list((getattr(executor, "_processes", None) or {}).values())  # earlier Pythons: no public way
+def _outcome_of(process, result) -> tuple[dict | None, BaseException | None]:
+    """(outcome, error) of a run's ended process from what it sent (None or False: nothing)."""
+    if result:
+        kind, payload = result
+        return (payload, None) if kind == "outcome" else (None, payload)
+    code = process.exitcode
+    if code is not None and code < 0:
+        how = f"killed by signal {signal.Signals(-code).name}" + (": e.g. out of memory" if -code == signal.SIGKILL else "")
+    else:
+        how = f"exit code {code}"
+    return None, RuntimeError(f"the run's process ended without a result ({how}); run the sweep again to resume it")
+
+
+def _stop_processes(processes: Sequence, timeout: float = 30.0) -> None:
+    """Terminate the runs' processes now and wait for them to end (killed if they do not)."""
     for process in processes:
         if process.is_alive():
             process.terminate()
     for process in processes:
         process.join(timeout)
+        if process.is_alive():
+            process.kill()
+            process.join()
 
 
 PRIVATE_RAY_ENVIRONMENT = {
