@@ -273,3 +273,26 @@ def test_a_run_directory_is_readable_like_any_file_its_user_writes(cli, tmp_path
     assert any(p.name == "state.pt" for p in files) and any(p.name == "config.yaml" for p in files)
     modes = {str(p.relative_to(tmp_path)): oct(p.stat().st_mode & 0o777) for p in files}
     assert set(modes.values()) == {"0o644"}, modes
+
+
+def test_a_run_made_by_another_process_while_this_one_builds_is_not_deleted(tmp_path, monkeypatch):
+    """start_run checks for an existing run, builds (slow), then takes the lock: a run another
+    process made and finished in between is looked at again under the lock, not removed."""
+    from mbexplore.runner import api
+    from mbexplore.runner.run_dir import RunDirectory
+
+    run_dir = tmp_path / "run"
+    real = api.TrainingRun
+
+    def building_while_another_process_finishes(config, directory, task=None):
+        other = RunDirectory(run_dir)
+        other.path.mkdir(parents=True, exist_ok=True)
+        other.config_path.write_text(config.to_yaml())
+        other.write_status("finished", env_step=210, episodes=5)
+        return real(config, directory, task)
+
+    monkeypatch.setattr(api, "TrainingRun", building_while_another_process_finishes)
+    with pytest.raises(api.RunDirectoryError, match="was made a run by another process meanwhile"):
+        api.start_run(_tiny_config(), run_dir)
+    assert RunDirectory(run_dir).status() == {"status": "finished", "env_step": 210, "episodes": 5}
+    assert RunDirectory(run_dir).trainer() is None  # the lock was given back

@@ -50,6 +50,13 @@ def start_run(
     # taken before the old directory goes, and the new directory's right after.
     replaced = directory.lock() if directory.path.is_dir() else None
     try:
+        # Looked at again under the lock: another process may have made a run here
+        # (and finished it) while this one was building, which only --overwrite replaces.
+        if not overwrite and (directory.config_path.is_file() or directory.status()["status"] in ("running", "finished")):
+            raise RunDirectoryError(
+                f"{directory.path} was made a run by another process meanwhile; use --overwrite to replace it, "
+                "or another --out"
+            )
         if directory.path.exists():
             directory.remove()
         directory.path.mkdir(parents=True)
