@@ -499,3 +499,14 @@ def test_sigterm_stops_a_local_sweep_and_its_runs_and_the_sweep_continues_later(
     again = run_cli("sweep", *args, "--until", str(stopped_at + 50))
     assert again.returncode == 0, again.stderr
     assert status(run) == {"status": "running", "env_step": stopped_at + 50, "episodes": status(run)["episodes"]}
+
+
+def test_a_private_ray_instance_is_kept_on_the_loopback_interface_whatever_the_environment(monkeypatch):
+    pytest.importorskip("ray")
+    from mbexplore.analysis.sweep import import_ray
+
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "1")  # would let Ray use the network address
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "1")  # the user's own choice, kept
+    import_ray(private=True)
+    assert os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0"
+    assert os.environ["RAY_USAGE_STATS_ENABLED"] == "1"

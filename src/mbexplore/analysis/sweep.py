@@ -550,6 +550,9 @@ def import_ray(private: bool = False):
     is set up (before its first import) to stay on the loopback interface.
     """
     if private:
+        # The loopback setting is forced (a private instance must not listen on the network);
+        # the usage-statistics one only defaults, the user may have opted in.
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = PRIVATE_RAY_ENVIRONMENT["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"]
         for key, value in PRIVATE_RAY_ENVIRONMENT.items():
             os.environ.setdefault(key, value)
     try:
