@@ -30,6 +30,26 @@ def test_colored_noise_is_standardized_and_low_frequency():
     assert corr(red) > 0.7 and abs(corr(white)) < 0.1
 
 
+@pytest.mark.parametrize("horizon", [15, 16])
+def test_colored_noise_has_unit_variance_at_every_step_and_keeps_its_zero_frequency(horizon):
+    x = colored_noise((20000, horizon, 1), 2.0, _gen(4), torch.device("cpu"), torch.float32)
+    per_step = x.var(dim=0).flatten()
+    assert per_step.min().item() > 0.95 and per_step.max().item() < 1.05
+    # A sample may shift the whole sequence one way: its mean over the horizon varies (at beta = 2
+    # the zero frequency carries most of the power); subtracting each sequence's mean made it 0.
+    assert x.mean(dim=1).std().item() > 0.4
+
+
+def test_icem_with_red_noise_can_push_every_step_to_a_bound():
+    """Maximise the sum of the actions in [-1, 1]: the plan must move as a whole, which noise
+    without its zero frequency cannot sample."""
+    objective = lambda pop: pop.sum(dim=(1, 2))  # noqa: E731
+    opt = _optimizer(num_iterations=5, population_size=350, noise_beta=2.0,
+                     lower_bound=torch.full((1,), -1.0), upper_bound=torch.full((1,), 1.0))
+    solution = opt.optimize(objective, torch.zeros(15, 1), _gen(5))
+    assert solution.mean().item() > 0.8 and solution.min().item() > 0.3
+
+
 def _optimizer(**kw):
     args = dict(num_iterations=4, population_size=100, elite_ratio=0.1, alpha=0.1,
                 lower_bound=torch.full((2,), -1.0), upper_bound=torch.full((2,), 1.0))

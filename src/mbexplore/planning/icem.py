@@ -26,22 +26,36 @@ from mbexplore.planning.cem import CEMOptimizer, Objective
 def colored_noise(
     shape: tuple[int, int, int], beta: float, generator: torch.Generator, device: torch.device, dtype: torch.dtype
 ) -> torch.Tensor:
-    """Standard-normal noise (P, H, A) whose power along H falls as ``1 / f**beta``.
+    """Gaussian noise (P, H, A) of unit variance per entry whose power along H falls as ``1 / f**beta``.
 
-    Gaussian Fourier coefficients are scaled by ``f**(-beta/2)`` and transformed
-    back; each sequence is then scaled to unit variance per action dim.
+    Each sequence (per action dim) is the inverse real FFT of Gaussian Fourier
+    coefficients with standard deviation ``f**(-beta/2)``, the zero frequency
+    weighted like the lowest nonzero one (``1 / H``). The coefficients of the
+    zero frequency and, for even ``H``, of the Nyquist frequency are real (those
+    of a real signal are), drawn with the variance of a complex one's two
+    parts together. Every sequence keeps its zero-frequency part, so a sample
+    can shift the whole plan one way (at ``beta = 2`` that part carries most
+    of the power); the whole is divided by the exact expected standard
+    deviation, not sequence by sequence, so ``beta = 0`` is white noise.
     """
     population, horizon, action_dim = shape
-    if beta == 0:
+    if beta == 0 or horizon == 1:
         return torch.randn(shape, generator=generator, device=device, dtype=dtype)
     freqs = torch.fft.rfftfreq(horizon, device=device, dtype=torch.float32)
-    freqs[0] = freqs[1] if horizon > 1 else 1.0  # the zero frequency gets the lowest nonzero one's weight
-    scale = freqs ** (-beta / 2)
+    freqs[0] = freqs[1]
+    scale = freqs ** (-beta / 2)  # std of each coefficient's real and imaginary parts
     n_freq = freqs.numel()
-    real = torch.randn(population, action_dim, n_freq, generator=generator, device=device)
-    imag = torch.randn(population, action_dim, n_freq, generator=generator, device=device)
-    signal = torch.fft.irfft(torch.complex(real * scale, imag * scale), n=horizon, dim=-1)
-    signal = (signal - signal.mean(dim=-1, keepdim=True)) / signal.std(dim=-1, keepdim=True).clamp_min(1e-8) if horizon > 1 else signal
+    real = torch.randn(population, action_dim, n_freq, generator=generator, device=device) * scale
+    imag = torch.randn(population, action_dim, n_freq, generator=generator, device=device) * scale
+    real_only = [0] + ([n_freq - 1] if horizon % 2 == 0 else [])
+    real[..., real_only] *= math.sqrt(2.0)
+    imag[..., real_only] = 0.0
+    # irfft's y_t = (X_0 + 2 sum_k Re(X_k e^{2 pi i k t / H}) [+ X_{H/2} (-1)^t]) / H: each interior
+    # frequency adds 4 scale_k^2 to H^2 Var(y_t), each real-only one 2 scale_k^2, the same at every t.
+    weight = torch.full_like(scale, 4.0)
+    weight[real_only] = 2.0
+    std = torch.sqrt((weight * scale**2).sum()) / horizon
+    signal = torch.fft.irfft(torch.complex(real, imag), n=horizon, dim=-1) / std
     return signal.transpose(1, 2).to(dtype)  # (P, H, A)
 
 
