@@ -161,3 +161,24 @@ def test_fit_records_the_target_scale_for_the_normalized_disagreement():
     scaled = (means / model.target_scale).var(dim=0, unbiased=True).mean(dim=-1)  # eq. 3.1 on scaled deltas
     torch.testing.assert_close(model.disagreement(obs, action), scaled, rtol=1e-4, atol=1e-8)
     assert not torch.allclose(raw, scaled)
+
+
+def test_an_improving_epoch_moves_every_members_best_as_mbrl_lib_does(monkeypatch):
+    """Scores [1, 1] -> [0.9, 0.995] -> [0.9, 0.986]: after epoch 1 member 2's best is 0.995, so epoch 2
+    (0.9% better) is no improvement and the weights of epoch 1 are restored. Keeping member 2's best at
+    1.0 counted epoch 2 as 1.4% better and restored its weights instead."""
+    import mbexplore.models.trainer as trainer_module
+
+    model = _model(ensemble_size=2)
+    obs, action, next_obs = _linear_data(n=64)
+    trainer = EnsembleTrainer(model, batch_size=32, num_epochs=2, patience=10, improvement_threshold=0.01)
+    sequence = iter([[1.0, 1.0], [0.9, 0.995], [0.9, 0.986], [0.9, 0.99]])  # before, epoch 1, epoch 2, final
+    monkeypatch.setattr(trainer, "_scores", lambda x, y: torch.tensor(next(sequence), dtype=torch.float64))
+    import copy
+    import types
+
+    saved = []  # the trainer's own deepcopy calls: one per kept best state
+    monkeypatch.setattr(trainer_module, "copy", types.SimpleNamespace(
+        deepcopy=lambda obj: saved.append(1) or copy.deepcopy(obj)))
+    trainer.fit(obs, action, next_obs, np.random.default_rng(0))
+    assert len(saved) == 1  # only epoch 1's weights were kept as the best

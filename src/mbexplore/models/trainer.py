@@ -121,7 +121,9 @@ class EnsembleTrainer:
             improvement = (best_scores - scores) / best_scores.abs().clamp_min(1e-12)
             improved = improvement > self.improvement_threshold
             if bool(improved.any()):
-                best_scores = torch.where(improved, scores, best_scores)
+                # Every member's best moves, also by gains below the threshold (mbrl-lib's
+                # torch.minimum): small gains then do not add up against a stale best.
+                best_scores = torch.minimum(best_scores, scores)
                 best_state = copy.deepcopy(ensemble.state_dict())
                 epochs_since_improvement = 0
             else:
