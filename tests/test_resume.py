@@ -212,28 +212,35 @@ def test_a_run_being_trained_is_neither_resumed_nor_replaced_by_another_process(
     assert json.loads((run_dir / "status.json").read_text())["env_step"] == 210
 
 
-def test_a_run_object_stopped_past_its_last_save_may_go_on(tmp_path):
-    """Ctrl-C in a Python session stops a run between saves; the same object is still the
-    run's last writer, so calling run() again continues it (nothing else touched the run)."""
-    from mbexplore.runner.api import start_run
+def test_a_run_object_interrupted_inside_a_step_is_refused_and_the_run_resumes_exactly(tmp_path):
+    """Ctrl-C in a Python session lands inside a step (planning, a model training): that object's
+    state may be half updated, so run() again is refused with what to do; resume_run continues
+    from the last save and reproduces the uninterrupted run."""
+    from mbexplore.runner.api import resume_run, start_run
+    from mbexplore.runner.loop import RunInterrupted
 
+    reference = tmp_path / "reference"
+    start_run(_tiny_config(), reference).run(progress=False)
     run_dir = tmp_path / "run"
     run = start_run(_tiny_config(), run_dir)
     one_step = run._one_step
 
-    def interrupted_at_205(bar):
-        one_step(bar)
-        if run.env_step == 205:
+    def interrupted_inside_step_205(bar):
+        if run.env_step == 204:
+            run.env_step += 1  # part of the step done, as a KeyboardInterrupt inside it leaves it
             raise KeyboardInterrupt
+        one_step(bar)
 
-    run._one_step = interrupted_at_205
+    run._one_step = interrupted_inside_step_205
     with pytest.raises(KeyboardInterrupt):
         run.run(progress=False)
     assert run.lock is None and json.loads((run_dir / "status.json").read_text())["env_step"] == 200
-    run._one_step = one_step
-    run.run(progress=False)
-    assert json.loads((run_dir / "status.json").read_text()) == {
-        "status": "finished", "env_step": 210, "episodes": run.episode}
+    with pytest.raises(RunInterrupted, match=r"interrupted inside step 205, .*last save \(step 200\) with "
+                                             r"mbexplore.resume_run"):
+        run.run(progress=False)
+    resume_run(run_dir).run(progress=False)
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "finished"
+    assert _rows(run_dir) == _rows(reference)
 
 
 def test_atomic_writes_keep_the_users_umask_and_leave_nothing_behind(tmp_path, monkeypatch):

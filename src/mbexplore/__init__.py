@@ -12,6 +12,7 @@ The Python API in one place::
 
 from mbexplore.config import ConfigError, ExperimentConfig, load_config
 from mbexplore.runner.api import resume_run, start_run, train
+from mbexplore.runner.loop import RunInterrupted
 from mbexplore.tasks import TASKS, Task, get_task
 from mbexplore.tasks.base import no_termination
 
@@ -21,6 +22,7 @@ __all__ = [
     "TASKS",
     "ConfigError",
     "ExperimentConfig",
+    "RunInterrupted",
     "Task",
     "get_task",
     "load_config",

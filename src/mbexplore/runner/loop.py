@@ -57,6 +57,10 @@ class RunSummary:
     wall_time_s: float
 
 
+class RunInterrupted(RuntimeError):
+    """A run object whose step an exception interrupted is asked to go on (resume the run instead)."""
+
+
 class TrainingRun:
     """All state of one training run, built from a validated config.
 
@@ -138,6 +142,9 @@ class TrainingRun:
         self.env_seeded = False
         self.elapsed_before = 0.0
         self.state_saved_at_step: int | None = None  # env step of the last resume state written or loaded
+        # The step an exception (Ctrl-C included) interrupted: its planning, model training or
+        # logging may be half done, so this object must not go on (see run()).
+        self.interrupted_in_step: int | None = None
         self.returns: list[float] = []
         self.best_return = -float("inf")
         self.first_best_step: int | None = None
@@ -161,7 +168,7 @@ class TrainingRun:
         self.lock = self.run_dir.lock()
         # The status names the step of the last saved state. If it is not the one this
         # object last saved or loaded (0: none yet), someone else trained the run meanwhile.
-        # (An object stopped by Ctrl-C past its last save may go on: it is still the last writer.)
+        # (An object interrupted inside a step never gets here: run() refuses it, see RunInterrupted.)
         saved_step = self.run_dir.status().get("env_step")
         own_step = self.state_saved_at_step or 0
         if isinstance(saved_step, int) and saved_step != own_step:
@@ -195,6 +202,12 @@ class TrainingRun:
         """
         cfg = self.config.train
         stop = cfg.num_steps if until is None else min(until, cfg.num_steps)
+        if self.interrupted_in_step is not None:
+            raise RunInterrupted(
+                f"this run object was interrupted inside step {self.interrupted_in_step}, so its state may be "
+                f"half updated; continue from the last save (step {self.state_saved_at_step or 0}) with "
+                f"mbexplore.resume_run('{self.run_dir.path}')"
+            )
         self._hold_lock()
         try:
             for log in (self.results, self.model_log, self.uncertainty_log):
@@ -202,7 +215,12 @@ class TrainingRun:
             bar = _progress_bar(cfg.num_steps, self.env_step, progress, self.config)
             try:
                 while self.env_step < stop:
-                    self._one_step(bar)
+                    step = self.env_step + 1
+                    try:
+                        self._one_step(bar)
+                    except BaseException:
+                        self.interrupted_in_step = step
+                        raise
                 if 0 < self.env_step < cfg.num_steps and self.state_saved_at_step != self.env_step:
                     self.save_checkpoint(model_snapshot=False)
             finally:
