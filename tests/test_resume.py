@@ -175,6 +175,18 @@ def test_a_run_describes_its_state_for_people(tmp_path):
     assert directory.describe_state() == "finished"
 
 
+def test_a_folder_with_only_a_lock_counts_as_empty(tmp_path):
+    from mbexplore.runner.run_dir import RunDirectory
+
+    directory = RunDirectory(tmp_path / "run")
+    assert not directory.holds_other_files()  # absent
+    directory.path.mkdir()
+    directory.lock().release()  # a lone .lock: a process killed right after creating the folder
+    assert directory.lock_path.exists() and not directory.holds_other_files()
+    (directory.path / "notes.txt").write_text("mine")
+    assert directory.holds_other_files()
+
+
 @pytest.mark.slow
 def test_a_run_being_trained_is_neither_resumed_nor_replaced_by_another_process(cli, tmp_path):
     from mbexplore.runner.api import resume_run, start_run

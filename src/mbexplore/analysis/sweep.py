@@ -237,8 +237,7 @@ def _check_existing(run_dir: Path, config: ExperimentConfig, warn: Callable[[str
             warn(f"{run_dir}: the {state} run there keeps its own config.yaml, which differs from the sweep's in "
                  f"{', '.join(differs)}")
         return effective
-    # A lone .lock is what a run killed right after creating its folder leaves (start_run accepts it).
-    if run_dir.is_dir() and any(p.name != ".lock" for p in run_dir.iterdir()):
+    if directory.holds_other_files():  # what start_run refuses too
         raise AnalysisError(f"{run_dir} holds files but no run (no config.yaml); remove them or choose another --out")
     return config.model_dump(mode="json")
 

@@ -34,9 +34,7 @@ def start_run(
         raise RunDirectoryError(f"{directory.path} is a file, not a directory; choose another --out")
     status = directory.status()["status"]
     is_run = status in ("running", "finished") or directory.config_path.is_file()
-    # (A lone .lock is what a process killed right after creating the directory leaves.)
-    foreign = directory.path.is_dir() and any(p != directory.lock_path for p in directory.path.iterdir())
-    if not is_run and foreign:
+    if not is_run and directory.holds_other_files():
         # --overwrite deletes a run directory, never a folder of other files.
         raise RunDirectoryError(f"{directory.path} holds files that are not a run; choose another --out")
     if is_run and not overwrite:

@@ -336,6 +336,12 @@ class RunDirectory:
     def is_finished(self) -> bool:
         return self.status().get("status") == "finished"
 
+    def holds_other_files(self) -> bool:
+        """Whether the folder holds anything besides a ``.lock``: a lone lock is
+        what a process killed right after creating the folder leaves, and counts
+        as an empty folder (a run may start there)."""
+        return self.path.is_dir() and any(p != self.lock_path for p in self.path.iterdir())
+
     def trainer(self) -> str | None:
         """Which process trains this run now, as ``"pid N"`` (``"pid N on HOST"`` for another
         host, which this one cannot check), or None when none does.
