@@ -161,12 +161,26 @@ def load_or_collect_dataset(
     saved = _saved_dataset(task, task_name, path, trajectories, seed, trial_length)
     if saved is not None:
         return saved, False
+    return collect_and_save_dataset(task, task_name, data_dir, trial_length, trajectories, seed), True
+
+
+def collect_and_save_dataset(
+    task: Task,
+    task_name: str,
+    data_dir: Path,
+    trial_length: int,
+    trajectories: int | None = None,
+    seed: int | None = None,
+) -> UncertaintyDataset:
+    """Collect the task's random-policy dataset and save it (atomically) in ``data_dir``,
+    replacing any file there (:func:`load_or_collect_dataset` reuses one instead)."""
+    path = data_dir / dataset_file_name(task_name)
     trajectories = DEFAULT_TRAJECTORIES if trajectories is None else trajectories
     seed = DEFAULT_DATA_SEED if seed is None else seed
     arrays = collect_random_dataset(task, trajectories, trial_length, seed)
     _write_npz(path, **arrays, task=np.asarray(task_name), seed=np.asarray(seed), trajectories=np.asarray(trajectories),
                trial_length=np.asarray(trial_length), collection=np.asarray(DATASET_COLLECTION))
-    return UncertaintyDataset(path, arrays["obs"], arrays["action"], arrays["next_obs"]), True
+    return UncertaintyDataset(path, arrays["obs"], arrays["action"], arrays["next_obs"])
 
 
 def d_unc_file_name(source: RunRecord) -> str:
@@ -284,8 +298,8 @@ def checkpoint_uncertainties(
             raise AnalysisError(f"cannot collect random-policy data for {name}: {err}") from None
         to_collect.append(name)
     for name in to_collect:
-        datasets[name], _ = load_or_collect_dataset(dynamics_of[name], name, data_dir, trial_length_of[name],
-                                                    trajectories, data_seed)
+        datasets[name] = collect_and_save_dataset(dynamics_of[name], name, data_dir, trial_length_of[name],
+                                                  trajectories, data_seed)
         if report is not None:
             report(f"collected {len(datasets[name])} random-policy transitions of {name}: {datasets[name].path}")
     return _score_checkpoints(runs, models, datasets, where, "checkpoint_uncertainty.csv", report)
