@@ -227,3 +227,10 @@ def test_a_checkpoint_evaluated_for_some_seeds_only_is_labelled_so(run_root):
     lone = [b for b in bars.bars if b.group == "2000"]
     assert [(b.label, b.num_seeds, b.mean) for b in lone] == [("pets", 1, 123.0)]
     assert [t.get_text() for t in bars.axes.texts] == [f"1 of {len(SEEDS['pets'])} seeds"]
+
+
+def test_a_reward_variants_figures_have_file_names_without_a_colon(run_root):
+    by_agent = group_runs(discover_runs(run_root))["cartpole"]
+    result = plot_training_return("halfcheetah:velocity_2", by_agent, "train", None, smoothing=0.0)
+    assert result.name == "halfcheetah-velocity_2_training_return"
+    assert "halfcheetah:velocity_2" in result.axes.get_title()  # people still read the task's own name

@@ -13,6 +13,8 @@ Per task:
 * ``<task>_transfer``: return of the last evaluated checkpoint on each reward
   variant (``evaluation.csv``; figs. 5.17, 5.18).
 
+A run trained on a reward variant (``halfcheetah:velocity_2``) is a task of its
+own here, its files named with ``-`` for the ``:`` (:func:`figure_stem`).
 A figure whose data no run has is left out. The x axis is training steps
 (``train``: the training environment's interactions, the random trial
 included) or every interaction (``total``: D_unc collection included).
@@ -75,11 +77,17 @@ class Bar:
     num_seeds: int
 
 
+def figure_stem(task: str, kind: str) -> str:
+    """``<task>_<kind>``, with a reward variant's ``:`` as ``-`` (``halfcheetah-velocity_2_transfer``):
+    a ``:`` is not allowed in Windows file names and is read as a host by scp and rsync."""
+    return f"{task.replace(':', '-')}_{kind}"
+
+
 @dataclass
 class PlotResult:
     """A figure and the numbers it shows."""
 
-    name: str  # file stem: <task>_<kind>
+    name: str  # file stem: figure_stem(task, kind)
     task: str
     kind: str
     figure: Figure
@@ -213,7 +221,7 @@ def plot_training_return(
     """Episode return vs steps per agent (mean ± std over seeds, smoothed), thesis curves dashed."""
     figure = _new_figure(f"{task}: training return (mean ± std over seeds)", X_LABELS[x_axis], "episode return")
     ax = figure.axes[0]
-    result = PlotResult(f"{task}_training_return", task, "training_return", figure)
+    result = PlotResult(figure_stem(task, "training_return"), task, "training_return", figure)
     x_max = 0.0
     for agent in agent_order(runs_by_agent):
         column = "env_step" if x_axis == "train" else "total_env_steps"
@@ -270,7 +278,7 @@ def plot_epsilon(
     """eps (eq. 3.2) after every model training, per exploration agent."""
     figure = _new_figure(f"{task}: exploration weight epsilon", X_LABELS[x_axis], "epsilon (eq. 3.2)")
     ax = figure.axes[0]
-    result = PlotResult(f"{task}_epsilon", task, "epsilon", figure)
+    result = PlotResult(figure_stem(task, "epsilon"), task, "epsilon", figure)
     agents = [a for a in agent_order(runs_by_agent) if a in EXPLORATION_AGENTS]
     x_max = 0.0
     for agent in agents:
@@ -306,7 +314,7 @@ def plot_model_uncertainty(
                          X_LABELS[x_axis].replace("steps", "steps at the checkpoint"),
                          "model uncertainty (eq. 3.4)")
     ax = figure.axes[0]
-    result = PlotResult(f"{task}_model_uncertainty", task, "model_uncertainty", figure)
+    result = PlotResult(figure_stem(task, "model_uncertainty"), task, "model_uncertainty", figure)
     for agent in agent_order(runs_by_agent):
         seeds = []
         for run in runs_by_agent[agent]:
@@ -390,7 +398,7 @@ def plot_checkpoint_evaluation(
     figure = _new_figure(f"{task}: checkpoint evaluation without exploration",
                          "checkpoint (training environment steps)", "evaluation return (mean ± std over seeds)")
     ax = figure.axes[0]
-    result = PlotResult(f"{task}_checkpoint_evaluation", task, "checkpoint_evaluation", figure)
+    result = PlotResult(figure_stem(task, "checkpoint_evaluation"), task, "checkpoint_evaluation", figure)
     result.bars = _bars_from(values, groups, agents)
     _draw_bars(ax, groups, result.bars, agents, {a: len(r) for a, r in runs_by_agent.items()})
     if x_axis == "total":
@@ -441,7 +449,7 @@ def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotR
     figure = _new_figure(f"{task}: transfer to other rewards ({at})",
                          "reward variant", "evaluation return (mean ± std over seeds)")
     ax = figure.axes[0]
-    result = PlotResult(f"{task}_transfer", task, "transfer", figure)
+    result = PlotResult(figure_stem(task, "transfer"), task, "transfer", figure)
     result.bars = _bars_from(values, groups, agents)
     _draw_bars(ax, groups, result.bars, agents, {a: len(r) for a, r in runs_by_agent.items()})
     ax.set_xticklabels(groups)
