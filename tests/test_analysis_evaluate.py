@@ -273,16 +273,19 @@ def explore_run(trained_run):
 
 def test_extending_a_resumed_exploration_run_extends_its_d_unc_interval_cap(explore_run, tmp_path):
     """A resume with a larger --steps loads the saved D_unc schedule but caps its adaptive
-    interval at the new num_steps / 10, not the old one."""
+    interval at the new num_steps / 10 (counted after the random trial), not the old one."""
     import shutil
 
     from mbexplore.runner.api import resume_run
 
     copy = tmp_path / "run"
     shutil.copytree(explore_run, copy)
-    assert resume_run(copy).sampling.num_steps == 260
+    resumed = resume_run(copy)
+    random_steps = resumed.config.train.random_steps  # the cap counts the steps after the random trial
+    assert resumed.sampling.num_steps == 260 - random_steps
+    resumed.close()
     run = resume_run(copy, num_steps=5000)
-    assert run.env_step == 260 and run.sampling.num_steps == 5000
+    assert run.env_step == 260 and run.sampling.num_steps == 5000 - random_steps
     assert run.sampling.last_collection_step is not None
 
 

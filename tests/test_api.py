@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -59,3 +61,46 @@ def test_train_a_users_own_env_from_python(tmp_path):
     # Random actions wander (about -30 over 40 steps); planning drives the point to the goal.
     assert np.mean(planned) > random_return + 10, returns
     assert min(planned) > -20, returns
+
+
+class Float64PointGoalEnv(PointGoalEnv):
+    """The same point, observed in float64 as many gymnasium envs are (e.g. MuJoCo v5)."""
+
+    def __init__(self):
+        super().__init__()
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed)
+        return obs.astype(np.float64), info
+
+    def step(self, action):
+        obs, *rest = super().step(action)
+        return (obs.astype(np.float64), *rest)
+
+
+def test_an_exploration_run_on_a_users_float64_env(tmp_path):
+    task = mbexplore.Task(
+        name="point-goal-64",
+        make_env=lambda: gym.wrappers.TimeLimit(Float64PointGoalEnv(), max_episode_steps=20),
+        reward_fn=point_reward,
+        termination_fn=mbexplore.no_termination,
+        obs_dim=2,
+        action_dim=2,
+    )
+    config = mbexplore.ExperimentConfig(
+        task="point-goal-64", agent="explore-random", device="cpu",
+        train={"num_steps": 60, "trial_length": 20, "freq_train_model": 20, "freq_model_checkpoint": 60},
+        dynamics={"hidden_size": 16, "num_hidden_layers": 1},
+        planner={"horizon": 4, "population_size": 20, "num_iterations": 2, "num_particles": 5},
+        exploration={"num_uncertainty_trajectories": 1},
+    )
+    summary = mbexplore.train(config, task=task, run_dir=tmp_path / "run", progress=False)
+    assert summary.env_steps == 60
+    import csv
+
+    with open(tmp_path / "run" / "uncertainty.csv") as f:
+        rows = list(csv.DictReader(f))
+    # eq. 3.4 on the float64 env's D_unc at every training (20, 40, 60); it was a dtype error
+    assert len(rows) == 3 and all(math.isfinite(float(r["model_uncertainty"])) for r in rows), rows
+

@@ -77,6 +77,8 @@ def test_epsilon_follows_eq_3_2_with_running_maximum():
     assert schedule.update(0.2) == pytest.approx(0.25)
     assert schedule.update(float("nan")) == pytest.approx(0.25)  # ... also when it is not 0
     assert schedule.sigma_max == pytest.approx(0.8)
+    assert schedule.update(float("inf")) == pytest.approx(0.25)  # a diverged model: inf / inf is no eps
+    assert schedule.sigma_max == pytest.approx(0.8) and math.isfinite(schedule.smoothed)
 
 
 def test_smoothed_epsilon_is_an_ema_and_rate_one_is_the_thesis_law():
@@ -126,6 +128,18 @@ def test_the_d_unc_interval_follows_the_eps_in_force_at_the_collection(tmp_path)
     # eps changed between the collections, so the eps after the update would give other intervals
     assert any(adaptive_frequency(float(rows[i]["epsilon"]), 200, 10_000_000) != int(rows[i]["uncertainty_sample_freq"])
                for i in refreshed)
+
+
+def test_the_d_unc_intervals_cap_counts_the_steps_after_the_random_trial(tmp_path):
+    # The thesis's code counts num_steps after its random trial: its 3,000-step cart-pole run
+    # (our --steps 3200) caps the interval at 300, not 320; resuming keeps that count.
+    config = load_config("cartpole", "explore-random", overrides=["train.num_steps=3200", "device=cpu"])
+    directory = RunDirectory(tmp_path / "run")
+    directory.path.mkdir()
+    run = TrainingRun(config, directory)
+    assert run.sampling.num_steps == 3000
+    run.sampling.collected(200, epsilon=0.5)  # 200 / 0.5 = 400, capped at 3,000 / 10
+    assert run.sampling.frequency == 300
 
 
 def test_uncertainty_sampling_schedule():

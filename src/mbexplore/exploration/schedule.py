@@ -15,6 +15,7 @@ D_unc is collected at the first training and again once at least ``freq``
 training steps have passed since the last collection; ``freq`` starts at
 ``uncertainty_sample_freq`` and, when adaptive, is set after each collection to
 ``int(min(max(trial_length / eps, trial_length), num_steps / 10))`` (SPEC),
+``num_steps`` counted as the thesis's code counts it, after the random trial,
 with the eps in force at the collection, i.e. the previous training's: the
 thesis's code sets the interval before it updates eps on the fresh D_unc
 (at the first collection eps is 1, so the first interval is ``trial_length``).
@@ -37,8 +38,10 @@ class EpsilonSchedule:
 
     def update(self, sigma_m: float) -> float:
         """Eq. 3.2 with the running maximum; returns the new eps in [0, 1]."""
-        if math.isnan(sigma_m):
-            return self.epsilon  # a broken evaluation leaves eps as it was
+        if not math.isfinite(sigma_m):
+            # A broken evaluation (nan) or a diverged model (inf: eps would be inf / inf)
+            # leaves eps as it was.
+            return self.epsilon
         if self.smoothed is None:
             self.smoothed = sigma_m
         else:
@@ -56,13 +59,21 @@ class EpsilonSchedule:
 
 
 def adaptive_frequency(epsilon: float, trial_length: int, num_steps: int) -> int:
-    """Training steps until the next D_unc collection (thesis 4.2; SPEC).
+    """The least number of training steps until the next D_unc collection (thesis 4.2;
+    SPEC): the collection comes at the first model training after them.
 
     ``int(min(max(trial_length / eps, trial_length), num_steps / 10))``; eps = 0
-    (a model no longer uncertain) gives the cap ``num_steps / 10``.
+    (a model no longer uncertain) gives the cap ``num_steps / 10``. ``num_steps``:
+    the run's steps after its random trial (:func:`steps_after_random_trial`), as
+    in the thesis's code, whose step count starts after that trial.
     """
     interval = math.inf if epsilon <= 0 else trial_length / epsilon
     return int(min(max(interval, trial_length), num_steps / 10))
+
+
+def steps_after_random_trial(num_steps: int, random_steps: int) -> int:
+    """What the thesis's code calls ``num_steps``: ours counts the random trial too."""
+    return max(num_steps - random_steps, 0)
 
 
 @dataclass

@@ -26,7 +26,12 @@ import torch
 
 from mbexplore.config import EXPLORATION_AGENTS, ExperimentConfig
 from mbexplore.data import ReplayBuffer
-from mbexplore.exploration import EpsilonSchedule, ExplorationObjective, UncertaintySampling
+from mbexplore.exploration import (
+    EpsilonSchedule,
+    ExplorationObjective,
+    UncertaintySampling,
+    steps_after_random_trial,
+)
 from mbexplore.planning import RandomAgent
 from mbexplore.runner.build import build_model, build_model_trainer, build_mpc_agent, resolve_device, seeded_generator
 from mbexplore.runner.run_dir import (
@@ -120,7 +125,7 @@ class TrainingRun:
                 frequency=ex.uncertainty_sample_freq or config.train.trial_length,
                 adaptive=ex.adaptive_uncertainty_freq,
                 trial_length=config.train.trial_length,
-                num_steps=config.train.num_steps,
+                num_steps=steps_after_random_trial(config.train.num_steps, config.train.random_steps),
             )
         self.unc_env_seeded = False
         self.d_unc: dict[str, np.ndarray] | None = None
@@ -385,7 +390,9 @@ class TrainingRun:
                 obs, _, terminated, truncated, _ = self.unc_env.step(action)
                 self.uncertainty_env_steps += 1
                 done = terminated or truncated
-        self.d_unc = {"obs": np.stack(observations), "action": np.stack(actions)}
+        # float32 as in the replay buffer: a user's env may return float64 observations.
+        self.d_unc = {"obs": np.stack(observations).astype(np.float32),
+                      "action": np.stack(actions).astype(np.float32)}
 
     def _postfix(self, planning_time: float) -> str:
         last = f"{self.returns[-1]:.1f}" if self.returns else "-"
@@ -486,7 +493,8 @@ class TrainingRun:
             self.sampling.load_state_dict(state["sampling"])
             # A resume may extend the run (--steps): the adaptive interval's cap
             # (num_steps / 10) follows the new length from the next collection on.
-            self.sampling.num_steps = self.config.train.num_steps
+            self.sampling.num_steps = steps_after_random_trial(self.config.train.num_steps,
+                                                               self.config.train.random_steps)
             self.unc_env = self.task.load_env_state(self.unc_env, state["unc_env"])
             self.unc_rng.bit_generator.state = state["unc_rng"]
             if self.config.agent == "explore-policy":
