@@ -18,7 +18,14 @@ TINY = ["--preset", "tiny", "--quiet"]
         (["train", "cartpole", "planner.horizon"], "malformed override 'planner.horizon'"),
         (["train", "cartpole", "--steps", "-5"], "train.num_steps: Input should be greater than or equal to 1"),
         (["train", "cartpole", "--seed", "x"], "invalid int value: 'x'"),
-        (["train", "cartpole", "--device", "tpu"], "invalid choice: 'tpu'"),
+        (["train", "cartpole", "--device", "tpu"], "unknown device 'tpu' (allowed: auto, cpu, cuda, cuda:N)"),
+        (["train", "cartpole", "device=gpu"], "unknown device 'gpu' (allowed: auto, cpu, cuda, cuda:N)"),
+        (["train", "cartpole", "task=halfcheetah"], "'task=halfcheetah' cannot be an override: give the task as TASK"),
+        (["train", "cartpole", "preset=tiny"], "'preset=tiny' cannot be an override: give the preset as --preset"),
+        (["train", "cartpole", "agent=random"], "'agent=random' cannot be an override: give the agent as --agent"),
+        (["train", "cartpole", "model_training.lr=.inf"], "model_training.lr: Input should be a finite number"),
+        (["train", "cartpole", "dynamics.min_logvar=.nan"], "dynamics.min_logvar: Input should be a finite number"),
+        (["train", "cartpole", "--bogus"], "unrecognized arguments: --bogus (see mbexplore train --help)"),
         (["train"], "missing TASK"),
         (["train", "cartpole", "--threads", "0"], "--threads must be >= 1"),
     ],
@@ -123,3 +130,42 @@ def test_overrides_may_stand_before_the_task(capsys):
     assert main(["config", "cartpole", "halfcheetah"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'halfcheetah'" in err[0]
+
+
+def test_config_refuses_an_unknown_reward_variant_as_train_does(cli, tmp_path):
+    result = cli("config", "cartpole:nosuch", cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown reward variant 'nosuch' for task cartpole" in lines[0], result.stderr
+
+
+def test_config_shows_what_train_would_run_with_its_options(cli, tmp_path):
+    result = cli("config", "cartpole", "--seed", "3", "--steps", "77", "--device", "cpu", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "seed: 3\n" in result.stdout and "num_steps: 77\n" in result.stdout and "device: cpu\n" in result.stdout
+
+
+def test_an_out_that_cannot_be_created_is_one_line(cli, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    for out, reason in [(tmp_path / "afile" / "run", "Not a directory"), (tmp_path / ("a" * 300), "File name too long")]:
+        result = cli("train", "cartpole", *TINY, "--steps", "50", "--out", str(out), cwd=tmp_path)
+        assert result.returncode == 2
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and f"cannot create the run directory {out}: {reason}" in lines[0], result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_resuming_a_run_of_a_users_own_task_from_the_command_line_names_the_python_call(cli, tmp_path):
+    from mbexplore.config import ExperimentConfig
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text(ExperimentConfig(task="point-goal").to_yaml())
+    before = sorted(p.name for p in run.iterdir())
+    result = cli("train", "--resume", str(run), cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "trained the task 'point-goal'" in lines[0], result.stderr
+    assert "mbexplore.resume_run(path, task=your_task)" in lines[0]
+    assert sorted(p.name for p in run.iterdir() if p.name != ".lock") == before
+

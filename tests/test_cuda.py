@@ -22,6 +22,15 @@ def test_auto_device_is_cuda_exactly_when_available():
             resolve_device("cuda")
 
 
+def test_a_cuda_index_past_the_gpus_is_refused_naming_them(monkeypatch):
+    # As on a machine with two GPUs (checked before torch would fail deep inside a run).
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert resolve_device("cuda:1") == torch.device("cuda", 1)
+    with pytest.raises(RuntimeError, match=r"torch sees 2 CUDA devices \(allowed here: auto, cpu, cuda, cuda:0, cuda:1\)"):
+        resolve_device("cuda:7")
+
+
 @cuda
 def test_planning_on_cuda_matches_cpu_shapes_and_bounds():
     config = load_config("cartpole", preset="tiny")

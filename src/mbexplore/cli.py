@@ -19,7 +19,7 @@ import sys
 import threading
 from pathlib import Path
 
-from mbexplore.config import AGENTS, ConfigError, ExperimentConfig, load_config, task_presets
+from mbexplore.config import AGENTS, DEVICES, ConfigError, ExperimentConfig, device_argument, load_config, task_presets
 from mbexplore.runner.allocator import keep_freed_memory
 
 
@@ -51,9 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--config", dest="config_file", metavar="FILE", help="a YAML file of settings, applied before key=value overrides")
     train.add_argument("--steps", type=int, help="environment steps, same as train.num_steps=N")
     train.add_argument("--until", type=int, metavar="STEP",
-                       help="stop at this env step, resumable with --resume (default: train.num_steps)")
+                       help="stop at this env step (at train.num_steps if that comes first), resumable with "
+                            "--resume (default: train.num_steps)")
     train.add_argument("--out", metavar="DIR", help="run directory (default runs/<task>/<agent>/seed_<n>)")
-    train.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="where models run (default auto)")
+    train.add_argument("--device", type=device_argument, default=None, help=f"where models run: {DEVICES} (default auto)")
     train.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
                        help="continue an interrupted run from its last checkpoint")
     train.add_argument("--overwrite", action="store_true", help="replace an existing run in the run directory")
@@ -63,11 +64,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("tasks", help="list the tasks and their presets")
 
-    show = sub.add_parser("config", help="print the resolved configuration of a run without starting it")
-    show.add_argument("items", nargs="*", metavar="TASK [key=value ...]")
-    show.add_argument("--agent", default="pets")
-    show.add_argument("--preset", default="thesis")
-    show.add_argument("--config", dest="config_file", metavar="FILE")
+    show = sub.add_parser("config", help="print the resolved configuration of a run without starting it",
+                          description="Print the configuration `mbexplore train` would run with these arguments "
+                                      "(the config.yaml it would write), without starting anything.")
+    show.add_argument("items", nargs="*", metavar="TASK [key=value ...]",
+                      help="the task, then config overrides such as planner.horizon=20")
+    show.add_argument("--agent", default="pets", help=f"one of: {', '.join(AGENTS)} (default pets)")
+    show.add_argument("--seed", type=int, default=None, help="the run's seed (default 0)")
+    show.add_argument("--preset", default="thesis", help="task preset (default thesis)")
+    show.add_argument("--config", dest="config_file", metavar="FILE", help="a YAML file of settings")
+    show.add_argument("--steps", type=int, help="environment steps, same as train.num_steps=N")
+    show.add_argument("--device", type=device_argument, default=None, help=f"{DEVICES} (default auto)")
     for module_name in COMMAND_MODULES:
         try:
             module = importlib.import_module(module_name)
@@ -157,6 +164,9 @@ def cmd_train(args) -> int:
             run = start_run(config, path, overwrite=args.overwrite)
     except (ConfigError, RunDirectoryError, RuntimeError) as err:
         return _fail(str(err))
+    except OSError as err:  # e.g. --out in a folder this user cannot write, or a name too long
+        where = f" ({err.filename})" if err.filename and str(err.filename) != str(path) else ""
+        return _fail(f"cannot create the run directory {path}: {err.strerror or err}{where}")
     try:
         summary = run.run(progress=not args.quiet, until=args.until)
     except KeyboardInterrupt:
@@ -198,14 +208,11 @@ def cmd_tasks(args) -> int:
 
 
 def cmd_config(args) -> int:
-    from mbexplore.tasks import TASKS
-
     task, overrides = _split_items(args.items)
     if task is None:
         return _fail("missing TASK")
     try:
-        config = load_config(task, args.agent, preset=args.preset, config_file=args.config_file,
-                             overrides=overrides, known_tasks=list(TASKS))
+        config = _config_from_args(args, task, overrides)
     except ConfigError as err:
         return _fail(str(err))
     print(config.to_yaml(), end="")
@@ -218,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     args, extra = parser.parse_known_args(argv)
     unknown = [item for item in extra if item.startswith("-") or not hasattr(args, "items")]
     if unknown:
-        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+        where = f"mbexplore {args.command}" if getattr(args, "command", None) else "mbexplore"
+        return _fail(f"unrecognized arguments: {' '.join(unknown)} (see {where} --help)")
     if extra:
         args.items = list(args.items) + extra
     handlers = {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}

@@ -19,6 +19,7 @@ rest of the code trusts a validated :class:`ExperimentConfig`.
 
 from __future__ import annotations
 
+import argparse
 import re
 from importlib import resources
 from pathlib import Path
@@ -27,7 +28,7 @@ from typing import Any, Literal
 import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 AGENTS = ("pets", "explore-random", "explore-policy", "random")
 """Agents a run can use: PETS, the thesis's exploration agent with a random or
@@ -35,13 +36,33 @@ policy pi_u (Alg. 3.1), and a uniform-random baseline."""
 
 EXPLORATION_AGENTS = ("explore-random", "explore-policy")
 
+DEVICES = "auto, cpu, cuda, cuda:N"
+"""The devices a run can name: ``auto`` is CUDA when torch sees a GPU, else the CPU."""
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+
+
+def check_device(name: str) -> str:
+    """``name`` if it is one of :data:`DEVICES`, else ValueError naming the allowed ones."""
+    if not isinstance(name, str) or not _DEVICE.match(name):
+        raise ValueError(f"unknown device {name!r} (allowed: {DEVICES})")
+    return name
+
+
+def device_argument(name: str) -> str:
+    """:func:`check_device` as an argparse ``type=``, for every command's ``--device``."""
+    try:
+        return check_device(name)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
 
 class ConfigError(ValueError):
     """A configuration problem, stated in one line for the user."""
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # inf / nan are no learning rate, bound or weight: refused where they enter.
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class DynamicsConfig(_Section):
@@ -139,12 +160,17 @@ class ExperimentConfig(_Section):
     agent: Literal["pets", "explore-random", "explore-policy", "random"] = "pets"
     preset: str = "thesis"
     seed: int = Field(0, ge=0)
-    device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$")
+    device: str = "auto"  # one of DEVICES
     dynamics: DynamicsConfig = DynamicsConfig()
     model_training: ModelTrainingConfig = ModelTrainingConfig()
     planner: PlannerConfig = PlannerConfig()
     train: TrainConfig = TrainConfig()
     exploration: ExplorationConfig = ExplorationConfig()
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, name: str) -> str:
+        return check_device(name)
 
     @model_validator(mode="after")
     def _check(self) -> "ExperimentConfig":
@@ -248,7 +274,7 @@ def load_config(
     known_tasks: list[str] | None = None,
 ) -> ExperimentConfig:
     """Assemble and validate a run configuration from its layers (see module docstring)."""
-    from mbexplore.tasks import canonical_task_name  # here: mbexplore.tasks imports this module
+    from mbexplore.tasks import canonical_task_name, get_task  # here: mbexplore.tasks imports this module
 
     # "<task>:<variant>" trains on a reward variant of <task> (tasks.get_task) with <task>'s presets,
     # named by the variant's one spelling (velocity_4.0 -> velocity_4: one run directory per reward).
@@ -256,6 +282,8 @@ def load_config(
     base_task = task.partition(":")[0]
     if known_tasks is not None and base_task not in known_tasks:
         raise ConfigError(f"unknown task '{base_task}' (allowed: {', '.join(known_tasks)})")
+    if known_tasks is not None and ":" in task:
+        get_task(task, 1)  # an unknown reward variant: ConfigError naming the allowed ones
     if agent not in AGENTS:
         raise ConfigError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
     presets = task_presets(base_task)
@@ -290,7 +318,15 @@ def load_config(
                     f"{path}: '{key}: {user[key]}' conflicts with the command line ('{layers[0][key]}')"
                 )
         layers.append(user)
-    layers.append(parse_overrides(list(overrides)))
+    override_layer = parse_overrides(list(overrides))
+    for key in ("task", "agent", "preset"):
+        if key in override_layer and override_layer[key] != layers[0][key]:
+            flag = {"task": "TASK", "agent": "--agent", "preset": "--preset"}[key]
+            raise ConfigError(
+                f"'{key}={override_layer[key]}' cannot be an override: give the {key} as {flag} "
+                f"(now '{layers[0][key]}'), which also chooses the presets"
+            )
+    layers.append(override_layer)
     try:
         merged = OmegaConf.to_container(OmegaConf.merge(*[OmegaConf.create(x) for x in layers]))
     except OmegaConfBaseException as err:

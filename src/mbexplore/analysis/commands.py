@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from mbexplore.analysis.runs import AnalysisError
-from mbexplore.config import ConfigError
+from mbexplore.config import DEVICES, ConfigError, device_argument
 
 
 def _fail(message: str) -> int:
@@ -298,8 +298,8 @@ def register(subparsers) -> None:
     evaluate.add_argument("--skip-done", action="store_true",
                           help="skip checkpoints and variants that evaluation.csv already holds with these "
                                "--episodes (or more) of this --seed, e.g. to continue an interrupted evaluation")
-    evaluate.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
-                          help="where the model runs (default: the run's setting)")
+    evaluate.add_argument("--device", type=device_argument, default=None,
+                          help=f"where the model runs: {DEVICES} (default: the run's setting)")
     evaluate.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(handler=cmd_evaluate)
@@ -318,7 +318,7 @@ def register(subparsers) -> None:
     uncertainty.add_argument("--d-unc-of", metavar="RUN_DIR",
                              help="score on this exploration run's D_unc (its last saved one) instead; "
                                   "writes checkpoint_uncertainty_d_unc_<agent>_seed_<n>.csv (of that run)")
-    uncertainty.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    uncertainty.add_argument("--device", type=device_argument, default="auto", help=f"{DEVICES} (default auto)")
     uncertainty.add_argument("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     uncertainty.add_argument("--quiet", action="store_true")
     uncertainty.set_defaults(handler=cmd_uncertainty)

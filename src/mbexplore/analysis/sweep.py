@@ -190,6 +190,9 @@ def plan_sweep(
     for agent in agents:
         if agent not in AGENTS:
             raise AnalysisError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
+    for item in overrides:
+        if item.partition("=")[0].strip() == "seed":
+            raise AnalysisError(f"'{item}' cannot be an override in a sweep: its seeds are --seeds, one run each")
     root = Path(out).resolve()
     _require_folder(root, "--out")
     extra = ([f"train.num_steps={steps}"] if steps is not None else []) + list(overrides)

@@ -7,7 +7,7 @@ from pathlib import Path
 from mbexplore.config import ExperimentConfig, load_run_config
 from mbexplore.runner.loop import RunSummary, TrainingRun, write_config
 from mbexplore.runner.run_dir import RunDirectory
-from mbexplore.tasks import Task
+from mbexplore.tasks import TASKS, Task
 
 
 class RunDirectoryError(RuntimeError):
@@ -81,6 +81,12 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
     lock = directory.lock()
     try:
         config = load_run_config(directory.config_path)
+        if task is None and config.task.partition(":")[0] not in TASKS:
+            raise RunDirectoryError(
+                f"{directory.path} trained the task '{config.task}', which is not one of mbexplore's "
+                f"({', '.join(TASKS)}); resume a run of your own Task from Python: "
+                "mbexplore.resume_run(path, task=your_task)"
+            )
         if num_steps is not None and num_steps != config.train.num_steps:
             if num_steps < config.train.num_steps:
                 raise RunDirectoryError(

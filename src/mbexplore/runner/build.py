@@ -26,7 +26,12 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise RuntimeError(f"device '{name}' requested but torch sees no CUDA device (allowed here: auto, cpu)")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        count = torch.cuda.device_count()
+        raise RuntimeError(f"device '{name}' requested but torch sees {count} CUDA device{'s' * (count != 1)} "
+                           f"(allowed here: auto, cpu, cuda, {', '.join(f'cuda:{i}' for i in range(count))})")
+    return device
 
 
 def seeded_generator(seed_sequence: np.random.SeedSequence, device: torch.device) -> torch.Generator:
