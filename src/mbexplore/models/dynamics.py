@@ -8,7 +8,9 @@ propagation rules of trajectory sampling (PETS 4; SPEC):
 * ``random_model`` (TS1, the thesis's): every model step, particles are dealt
   afresh to the members, balanced so each member gets the same number;
 * ``fixed_model`` (TSinf): one dealing per planned trajectory, kept for all steps;
-* ``expectation``: the average of the members' means, no sampling.
+* ``expectation``: the average of the elites' means, no sampling (PETS's "E"
+  mode; mbrl-lib's ``expectation`` averages means and log-variances and then
+  samples; the thesis uses neither).
 
 A dealing is a permutation ``perm`` of the (padded) particle indices: member
 ``k`` evaluates the particles ``perm[k*G:(k+1)*G]`` (``G`` = group size), so
