@@ -78,3 +78,27 @@ def test_bf16_planning_copy_is_rebuilt_when_the_model_is_moved_or_cast():
     assert after is not before and after.weights[-1].device.type == "cpu"
     bias_row = model.ensemble.head.weight.shape[1]  # the head's bias rides in the row after its inputs
     torch.testing.assert_close(after.weights[-1][:, bias_row].float(), model.ensemble.head.bias[:, 0].bfloat16().float())
+
+
+@pytest.mark.parametrize("through_parent", [False, True])
+def test_bf16_planning_copy_follows_a_load_state_dict(through_parent):
+    """Loading weights rebuilds the copy, also when the load is a parent module's (torch then
+    calls no load_state_dict of the model itself, only its post hooks)."""
+    from mbexplore.runner.build import build_model
+    from mbexplore.tasks import get_task
+
+    config = load_config("cartpole", preset="tiny")
+    task = get_task("cartpole", 200)
+    source = build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(1))
+    target = build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(0))
+    target.set_planning_dtype(torch.bfloat16)
+    if through_parent:
+        torch.nn.ModuleDict({"dynamics": target}).load_state_dict({"dynamics." + k: v for k, v in source.state_dict().items()})
+    else:
+        target.load_state_dict(source.state_dict())
+    x = torch.randn(source.ensemble_size, 7, source.ensemble.in_size, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        expected, _ = source.ensemble(x)
+        planned, _ = target._planning_ensemble(x)
+    error = (planned.float() - expected).abs().max()
+    assert error < 0.02 * expected.abs().max(), (error, expected.abs().max())  # bf16 rounding, not other weights

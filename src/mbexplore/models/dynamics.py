@@ -40,6 +40,11 @@ PROPAGATIONS = ("random_model", "fixed_model", "expectation")
 PLANNING_CHUNK_BYTES = 6 * 2**20
 
 
+def _refresh_after_load(model: "DynamicsModel", incompatible_keys) -> None:
+    """load_state_dict post hook: rebuild the planning copy from the loaded weights."""
+    model.weights_changed()
+
+
 class DynamicsModel(nn.Module):
     """A probabilistic ensemble over the task's state deltas.
 
@@ -90,6 +95,9 @@ class DynamicsModel(nn.Module):
         # used raw deltas (False).
         self.register_buffer("target_scale", torch.ones(obs_dim))
         self.normalize_disagreement = False
+        # After any load_state_dict that reaches these weights, this model's own or a
+        # parent module's (torch runs submodules' post hooks, not their load_state_dict).
+        self.register_load_state_dict_post_hook(_refresh_after_load)
 
     def set_planning_dtype(self, dtype: torch.dtype) -> None:
         """Plan in ``dtype`` (torch.float32 or torch.bfloat16 / float16)."""
@@ -112,10 +120,6 @@ class DynamicsModel(nn.Module):
         self.weights_changed()
         return result
 
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
-        self.weights_changed()
-        return result
 
     @property
     def _planning_ensemble(self) -> GaussianEnsemble | FoldedBiasEnsemble:
