@@ -63,6 +63,11 @@ def test_overrides_are_typed_and_grouped():
     assert cfg.model_training.bootstrap is False and cfg.train.freq_train_model == 10
 
 
+def test_booleans_still_set_boolean_fields_and_numbers_still_set_floats():
+    cfg = load_config("cartpole", overrides=["dynamics.learn_logvar_bounds=true", "planner.alpha=0", "planner.elite_ratio=1"])
+    assert cfg.dynamics.learn_logvar_bounds is True and cfg.planner.alpha == 0.0 and cfg.planner.elite_ratio == 1.0
+
+
 def test_presets_are_listed():
     assert task_presets("cartpole")[0] == "thesis"
     assert "tiny" in task_presets("cartpole")
@@ -83,6 +88,11 @@ def test_presets_are_listed():
         ({"agent": "explore-random", "overrides": ["dynamics.ensemble_size=1", "dynamics.num_elites=1"]},
          "needs dynamics.ensemble_size >= 2"),
         ({"preset": "huge"}, "unknown preset 'huge' for task 'cartpole' (allowed: thesis, icem, tiny"),
+
+        ({"overrides": ["train.trial_length=true"]}, "train.trial_length: expected an integer, not a boolean (got True)"),
+        ({"overrides": ["planner.alpha=false"]}, "planner.alpha: expected a number, not a boolean"),
+        ({"overrides": ["exploration.uncertainty_sample_freq=true"]},
+         "exploration.uncertainty_sample_freq: expected an integer, not a boolean"),
     ],
 )
 def test_bad_configuration_is_one_line_naming_the_problem(kwargs, fragment):

@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("items", nargs="*", metavar="TASK [key=value ...]",
                        help="the task, then config overrides such as planner.horizon=20")
     train.add_argument("--agent", default="pets", help=f"one of: {', '.join(AGENTS)} (default pets)")
-    train.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
+    train.add_argument("--seed", type=int, default=None, help="the run's seed (default 0)")
     train.add_argument("--preset", default="thesis", help="task preset (default thesis; see `mbexplore tasks`)")
     train.add_argument("--config", dest="config_file", metavar="FILE", help="a YAML file of settings, applied before key=value overrides")
     train.add_argument("--steps", type=int, help="environment steps, same as train.num_steps=N")
@@ -99,6 +99,12 @@ def _split_items(items: list[str]) -> tuple[str | None, list[str]]:
 def _config_from_args(args, task: str, overrides: list[str]) -> ExperimentConfig:
     from mbexplore.tasks import TASKS
 
+    # An option and an override of the same key would leave one of them silently unused.
+    overridden = {item.partition("=")[0].lstrip("+~"): item.partition("=")[2] for item in overrides}
+    for flag, key in (("--seed", "seed"), ("--steps", "train.num_steps"), ("--device", "device")):
+        value = getattr(args, flag[2:], None)
+        if value is not None and key in overridden:
+            raise ConfigError(f"{flag} {value} and the override '{key}={overridden[key]}' both set {key}: give one of them")
     extra = list(overrides)
     if getattr(args, "seed", None) is not None:
         extra.insert(0, f"seed={args.seed}")
@@ -132,7 +138,7 @@ def cmd_train(args) -> int:
             ignored = [name for name, given in [
                 ("TASK", isinstance(args.resume, str) and task is not None),
                 ("--agent", isinstance(args.resume, str) and args.agent != "pets"),
-                ("--seed", isinstance(args.resume, str) and args.seed != 0),
+                ("--seed", isinstance(args.resume, str) and args.seed is not None),
                 ("--preset", args.preset != "thesis"), ("--config", args.config_file is not None),
                 ("--device", args.device is not None), ("--overwrite", args.overwrite),
                 ("--out", isinstance(args.resume, str) and args.out is not None),

@@ -23,12 +23,12 @@ import argparse
 import re
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin
 
 import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 AGENTS = ("pets", "explore-random", "explore-policy", "random")
 """Agents a run can use: PETS, the thesis's exploration agent with a random or
@@ -63,6 +63,25 @@ class ConfigError(ValueError):
 class _Section(BaseModel):
     # inf / nan are no learning rate, bound or weight: refused where they enter.
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        # pydantic reads true as 1 for an int field: `seed=true` would silently be seed 1.
+        if isinstance(value, bool):
+            annotation = cls.model_fields[info.field_name].annotation
+            if annotation is not bool and bool not in get_args(annotation):
+                raise ValueError(f"expected {_expected(annotation)}, not a boolean")
+        return value
+
+
+def _expected(annotation: Any) -> str:
+    """What a field takes, in words: 'an integer', 'a number', 'one of: fp32, bf16, fp16'."""
+    if get_origin(annotation) is Literal:
+        return "one of: " + ", ".join(str(a) for a in get_args(annotation))
+    kinds = [a for a in (get_args(annotation) or (annotation,)) if a is not type(None)]
+    words = {int: "an integer", float: "a number", str: "a string"}
+    return " or ".join(words.get(a, getattr(a, "__name__", str(a))) for a in kinds)
 
 
 class DynamicsConfig(_Section):
