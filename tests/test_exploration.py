@@ -507,11 +507,17 @@ def test_a_run_saved_before_pi_u_had_its_own_generator_resumes_exactly(tmp_path)
     cut, cut_dir = old_style_run(tmp_path / "cut")
     cut.run(progress=False, until=260)
     state = torch.load(cut_dir.state_path, weights_only=False)
-    del state["exploration"]["unc_plan_generator"]
+    state["exploration"].pop("unc_plan_generator", None)  # as such a version saved it
     torch.save(state, cut_dir.state_path)
     resumed = TrainingRun(config, cut_dir)
     assert resumed.load_checkpoint() and resumed.env_step == 260
     assert resumed.unc_agent.sampler.generator is resumed.plan_generator
-    resumed.run(progress=False)
+    resumed.run(progress=False, until=300)
+    resumed.close()
+    # Resumed once more from the state this version saved: it still shares the generator.
+    again = TrainingRun(config, cut_dir)
+    assert again.load_checkpoint() and again.env_step == 300
+    assert again.unc_agent.sampler.generator is again.plan_generator
+    again.run(progress=False)
     assert _rows(cut_dir.path / "results.csv") == _rows(reference_dir.path / "results.csv")
     assert _rows(cut_dir.path / "uncertainty.csv") == _rows(reference_dir.path / "uncertainty.csv")

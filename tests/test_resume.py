@@ -183,8 +183,94 @@ def test_a_folder_with_only_a_lock_counts_as_empty(tmp_path):
     directory.path.mkdir()
     directory.lock().release()  # a lone .lock: a process killed right after creating the folder
     assert directory.lock_path.exists() and not directory.holds_other_files()
+    (directory.path / ".config.yaml.0123456789ab.tmp").write_text("task: cartp")  # killed mid-write
+    assert not directory.holds_other_files()
     (directory.path / "notes.txt").write_text("mine")
     assert directory.holds_other_files()
+
+
+def test_a_run_killed_while_writing_its_first_config_can_be_started_again(tmp_path):
+    from mbexplore.runner.api import start_run
+    from mbexplore.runner.run_dir import RunDirectory
+
+    directory = RunDirectory(tmp_path / "run")
+    directory.path.mkdir()
+    directory.lock().release()
+    (directory.path / ".config.yaml.0123456789ab.tmp").write_text("task: cartp")
+    run = start_run(_tiny_config(), directory.path)
+    run.close()
+    assert sorted(p.name for p in directory.path.iterdir()) == [".lock", "config.yaml", "status.json"]
+
+
+def test_an_overwrite_whose_delete_is_interrupted_leaves_no_half_deleted_run(tmp_path, monkeypatch):
+    import shutil
+
+    from mbexplore.runner import run_dir as run_dir_module
+    from mbexplore.runner.api import start_run
+
+    old = tmp_path / "run"
+    start_run(_tiny_config(), old).run(progress=False, until=200)
+    real_rmtree = shutil.rmtree
+
+    def interrupted(path, *args, **kwargs):  # Ctrl-C after the first file
+        first = next(p for p in Path(path).iterdir() if p.is_file())
+        first.unlink()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_dir_module.shutil, "rmtree", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        start_run(_tiny_config(), old, overwrite=True)
+    monkeypatch.setattr(run_dir_module.shutil, "rmtree", real_rmtree)
+    assert not old.exists()  # the old run went aside in one step; nothing half-deleted is left at --out
+    assert [p.name.startswith(".run.removed-") for p in tmp_path.iterdir()] == [True]
+    start_run(_tiny_config(), old).close()  # a new run starts there
+
+
+def test_a_run_killed_before_its_first_checkpoint_restarts_without_its_old_tensorboard_events(tmp_path):
+    from mbexplore.runner.api import resume_run, start_run
+
+    run_dir = tmp_path / "run"
+    start_run(_tiny_config(), run_dir).close()  # as a kill before the first checkpoint leaves it
+    events = run_dir / "tensorboard" / "events.out.tfevents.old"
+    events.parent.mkdir()
+    events.write_bytes(b"episode rows of the random trial")
+    resumed = resume_run(run_dir)
+    assert resumed.env_step == 0 and not events.exists()
+    resumed.close()
+
+
+def test_a_resume_clears_the_temporaries_of_a_trainer_killed_mid_write(tmp_path):
+    from mbexplore.runner.api import resume_run, start_run
+
+    run_dir = tmp_path / "run"
+    start_run(_tiny_config(), run_dir).run(progress=False, until=210)
+    trainers = [run_dir / "checkpoints" / ".state.pt.0123456789ab.tmp", run_dir / ".status.json.abcdef012345.tmp",
+                run_dir / "checkpoints" / ".model_00000200.pt.00000000ffff.tmp"]
+    others = [run_dir / ".evaluation.csv.0123456789ab.tmp", run_dir / "notes.tmp"]  # an evaluation's, a user's
+    for path in trainers + others:
+        path.write_bytes(b"partial")
+    resume_run(run_dir).close()
+    assert not any(p.exists() for p in trainers) and all(p.exists() for p in others)
+
+
+def test_a_resume_whose_logs_lost_rows_the_checkpoint_counts_is_refused(tmp_path):
+    """A crash that lost logged rows (they are on the disk before the state that counts them, so
+    only a damaged disk does this) stops the resume with one line and leaves the files as they were."""
+    from mbexplore.runner.api import resume_run, start_run
+
+    run_dir = tmp_path / "run"
+    start_run(_tiny_config(), run_dir).run(progress=False, until=210)
+    lines = (run_dir / "results.csv").read_text().splitlines(keepends=True)
+    assert len(lines) >= 3
+    (run_dir / "results.csv").write_text("".join(lines[:-1]))  # the last episode's row gone
+    files = lambda: {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"}  # noqa: E731
+    before = files()
+    with pytest.raises(RuntimeError, match=r"results.csv holds \d+ rows but the checkpoint counts \d+: rows were lost"):
+        resume_run(run_dir)
+    assert files() == before
+    from mbexplore.runner.run_dir import RunDirectory
+
+    RunDirectory(run_dir).lock().release()  # the refused resume gave the lock back
 
 
 @pytest.mark.slow

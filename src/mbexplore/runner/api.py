@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 from mbexplore.config import ExperimentConfig, load_run_config
@@ -80,6 +81,7 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
     # which must never happen under a process still training the run.
     lock = directory.lock()
     try:
+        directory.remove_trainer_temporaries()
         config = load_run_config(directory.config_path)
         if task is None and config.task.partition(":")[0] not in TASKS:
             raise RunDirectoryError(
@@ -96,11 +98,15 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
             config.train.num_steps = num_steps
         run = TrainingRun(config, directory, task)
         if not run.load_checkpoint():
-            # Killed before its first checkpoint: start over, keeping nothing half-done.
+            # Killed before its first checkpoint: start over, keeping nothing half-done
+            # (TensorBoard too: a writer starting at step 0 purges no earlier events).
             for log in (run.results, run.model_log, run.uncertainty_log):
                 log.path.unlink(missing_ok=True)
-        write_config(directory, config)
+            shutil.rmtree(directory.tensorboard_dir, ignore_errors=True)
+        # The status first: a kill between the two leaves an extended run "running" at
+        # its old length (resumable), never "finished" under a config that asks for more.
         directory.write_status("running", env_step=run.env_step, episodes=run.episode)
+        write_config(directory, config)
     except BaseException:
         lock.release()
         raise

@@ -457,6 +457,9 @@ class TrainingRun:
             "best_return": self.best_return,
             "first_best_step": self.first_best_step,
         }
+        # The rows this state counts reach the disk first: a resume trusts them (truncate).
+        for log in (self.results, self.model_log, self.uncertainty_log):
+            log.sync()
         atomic_torch_save(self.run_dir.state_path, state)
         self.state_saved_at_step = self.env_step
         self.tensorboard.flush()
@@ -478,7 +481,10 @@ class TrainingRun:
                 unc_rng=self.unc_rng.bit_generator.state,
                 unc_agent=self.unc_agent.state_dict(),
             )
-            if self.config.agent == "explore-policy":
+            # A run resumed from a version whose pi_u shared the training planner's
+            # generator keeps sharing it (see _load_exploration_state), so it saves no
+            # generator of its own: its next resume must share it again.
+            if self.config.agent == "explore-policy" and self.unc_agent.sampler.generator is self.unc_plan_generator:
                 state["unc_plan_generator"] = self.unc_plan_generator.get_state()
         return state
 

@@ -91,6 +91,14 @@ def _create_temporary_beside(path: Path) -> tuple[int, Path]:
     raise FileExistsError(f"could not create a temporary file beside {path}")
 
 
+def _is_write_temporary(path: Path) -> bool:
+    """Whether ``path`` is a temporary of :func:`_create_temporary_beside` (``.<name>.<12 hex>.tmp``),
+    which a process killed during an atomic write leaves behind."""
+    name = path.name
+    return name.startswith(".") and name.endswith(".tmp") and len(name) > 18 and name[-17] == "." and all(
+        c in "0123456789abcdef" for c in name[-16:-4])
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -148,9 +156,27 @@ class CsvLog:
         reader = csv.DictReader(io.StringIO("".join(lines)))
         return [row for row in reader if len(row) == len(self.columns) and None not in row.values()]
 
+    def sync(self) -> None:
+        """Force the appended rows to the disk (before a checkpoint that counts them is written)."""
+        if self.path.exists():
+            with open(self.path, "rb") as handle:
+                os.fsync(handle.fileno())
+
     def truncate(self, num_rows: int) -> None:
-        """Keep the header and the first ``num_rows`` complete rows (atomically)."""
-        rows = self.rows()[:num_rows]
+        """Keep the header and the first ``num_rows`` complete rows (atomically).
+
+        Fewer than ``num_rows`` rows means rows a checkpoint counted were lost, and
+        the log cannot be continued as the uninterrupted run would have written it:
+        RuntimeError, the file left as it is.
+        """
+        rows = self.rows()
+        if len(rows) < num_rows:
+            raise RuntimeError(
+                f"{self.path} holds {len(rows)} rows but the checkpoint counts {num_rows}: rows were lost "
+                "(a crash before they reached the disk?), so the run cannot continue exactly; start it anew "
+                "with --overwrite"
+            )
+        rows = rows[:num_rows]
         out = io.StringIO()
         writer = csv.writer(out, lineterminator="\n")  # as ensure() and append() write lines
         writer.writerow(self.columns)
@@ -300,6 +326,27 @@ class RunDirectory:
         """Take the run's lock (:class:`RunDirectoryInUse` when another process holds it)."""
         return RunLock(self.lock_path).acquire()
 
+    TRAINER_FILES = ("config.yaml", "status.json", "results.csv", "model_train.csv", "uncertainty.csv")
+
+    def remove_trainer_temporaries(self) -> list[Path]:
+        """Delete what a trainer killed during an atomic write left: ``.<file>.<hex>.tmp`` of
+        its own files (the state and model checkpoints can be as large as the replay buffer).
+
+        Only for the lock's holder: the temporaries of an evaluation writing
+        ``evaluation.csv`` meanwhile (under its own lock) are not the trainer's and stay.
+        Returns the paths removed.
+        """
+        removed = []
+        for folder, is_ours in ((self.path, lambda name: name in self.TRAINER_FILES),
+                                (self.checkpoint_dir, lambda name: name == "state.pt" or name.startswith("model_"))):
+            if not folder.is_dir():
+                continue
+            for p in folder.iterdir():
+                if _is_write_temporary(p) and is_ours(p.name[1:-17]):
+                    p.unlink(missing_ok=True)
+                    removed.append(p)
+        return removed
+
     def model_checkpoint_path(self, env_step: int) -> Path:
         return self.checkpoint_dir / f"model_{env_step:08d}.pt"
 
@@ -337,10 +384,13 @@ class RunDirectory:
         return self.status().get("status") == "finished"
 
     def holds_other_files(self) -> bool:
-        """Whether the folder holds anything besides a ``.lock``: a lone lock is
-        what a process killed right after creating the folder leaves, and counts
-        as an empty folder (a run may start there)."""
-        return self.path.is_dir() and any(p != self.lock_path for p in self.path.iterdir())
+        """Whether the folder holds anything besides a ``.lock`` and the temporaries of
+        atomic writes: that is what a process killed right after creating the folder
+        (or while writing its first config.yaml) leaves, and counts as an empty
+        folder (a run may start there)."""
+        return self.path.is_dir() and any(
+            p != self.lock_path and not _is_write_temporary(p) for p in self.path.iterdir()
+        )
 
     def trainer(self) -> str | None:
         """Which process trains this run now, as ``"pid N"`` (``"pid N on HOST"`` for another
@@ -375,4 +425,9 @@ class RunDirectory:
         return f"stopped at step {int(status.get('env_step') or 0):,} (resumable)"
 
     def remove(self) -> None:
-        shutil.rmtree(self.path)
+        """Delete the run directory: first renamed aside (one atomic step), then deleted,
+        so an interrupted or failed delete (Ctrl-C, a file held open on NFS) leaves a
+        hidden ``.<name>.removed-*`` sibling behind, never a half-deleted run."""
+        aside = self.path.with_name(f".{self.path.name}.removed-{secrets.token_hex(4)}")
+        os.replace(self.path, aside)
+        shutil.rmtree(aside, ignore_errors=True)
