@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import shutil
 import threading
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -430,3 +431,38 @@ def test_one_speed_has_one_variant_name():
     assert get_task("halfcheetah:velocity_4.0", 1000).name == "halfcheetah:velocity_4"
     assert load_config("halfcheetah:velocity_4.0", "pets", preset="tiny").task == "halfcheetah:velocity_4"
     assert load_config("halfcheetah:velocity_-1.50", "pets", preset="tiny").task == "halfcheetah:velocity_-1.5"
+
+
+def _deny_writing(monkeypatch, folder):
+    """os.access as for a folder this user may not write (tests may run as root, who may write anything)."""
+    from mbexplore.analysis import commands
+
+    real = commands.os.access
+    monkeypatch.setattr(commands.os, "access", lambda path, mode: False if (
+        Path(path) == Path(folder) and mode & commands.os.W_OK) else real(path, mode))
+
+
+def test_evaluate_a_run_folder_that_is_not_writable_fails_before_any_episode(checkpointed_run, capsys, monkeypatch):
+    _deny_writing(monkeypatch, checkpointed_run)
+    assert main(["evaluate", str(checkpointed_run)]) == 2  # the empty checkpoints would not load: checked first
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"the folder {checkpointed_run} is not writable" in err[0], err
+
+
+def test_uncertainty_with_a_data_dir_that_is_not_writable_fails_before_collecting(trained_run, tmp_path, capsys,
+                                                                                   monkeypatch):
+    data = tmp_path / "data"
+    data.mkdir()
+    _deny_writing(monkeypatch, data)
+    assert main(["uncertainty", str(trained_run), "--data-dir", str(data)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--data-dir {data}: the folder {data} is not writable" in err[0], err
+    assert list(data.iterdir()) == []
+
+
+def test_a_run_folder_named_like_an_override_is_a_run_folder(checkpointed_run, tmp_path, capsys):
+    ablation = tmp_path / "lr=1e-3"
+    shutil.copytree(checkpointed_run, ablation)
+    assert main(["evaluate", str(ablation), "--checkpoint", "999"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no checkpoint at step 999" in err[0], err

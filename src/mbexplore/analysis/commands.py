@@ -33,9 +33,11 @@ def _say(args, message: str) -> None:
 
 
 def _split_overrides(items) -> tuple[list[str], list[str]]:
-    """(plain items, key=value overrides), in their order."""
+    """(plain items, key=value overrides), in their order. An item with ``=`` that names an
+    existing path is a path (ablation folders are often called ``lr=1e-3``)."""
     items = list(items or [])
-    return [i for i in items if "=" not in i], [i for i in items if "=" in i]
+    is_override = [("=" in i and not Path(i).exists()) for i in items]
+    return ([i for i, o in zip(items, is_override) if not o], [i for i, o in zip(items, is_override) if o])
 
 
 def _set_threads(args) -> None:
@@ -82,6 +84,8 @@ def cmd_evaluate(args) -> int:
             raise AnalysisError(f"--seed must be >= 0 (got {args.seed})")
         _set_threads(args)
         runs = _load_runs(paths)
+        for run in runs:  # evaluation.csv goes into the run: checked before hours of episodes
+            _check_writable_location(run.path, "RUN_DIR")
         plans = [plan_evaluation(run, args.checkpoint, args.variants or [], overrides, args.device) for run in runs]
         for plan in plans:
             evaluate_run(plan, args.episodes, args.seed, report=lambda line: _say(args, line),
@@ -89,12 +93,14 @@ def cmd_evaluate(args) -> int:
             _say(args, f"wrote {plan.run.path / 'evaluation.csv'}")
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
+    except OSError as err:  # e.g. the disk filled up; each finished checkpoint's rows are kept (--skip-done)
+        return _fail(f"cannot write the evaluation: {err}")
     return 0
 
 
 def cmd_uncertainty(args) -> int:
     """Eq. 3.4 of every checkpoint on one random-policy dataset per task -> checkpoint_uncertainty.csv."""
-    from mbexplore.analysis.uncertainty import checkpoint_uncertainties
+    from mbexplore.analysis.uncertainty import checkpoint_uncertainties, default_data_dir
 
     try:
         paths, overrides = _split_overrides(args.items)
@@ -110,11 +116,17 @@ def cmd_uncertainty(args) -> int:
         _set_threads(args)
         runs = _load_runs(paths)
         source = _load_runs([args.d_unc_of])[0] if args.d_unc_of else None
+        # Where the datasets and each run's scores go, checked before anything is collected.
+        _check_writable_location(Path(args.data_dir) if args.data_dir else default_data_dir(runs), "--data-dir")
+        for run in runs:
+            _check_writable_location(run.path, "RUN_DIR")
         checkpoint_uncertainties(runs, data_dir=args.data_dir, trajectories=args.trajectories,
                                  data_seed=args.data_seed, device=args.device, report=lambda line: _say(args, line),
                                  d_unc_of=source)
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
+    except OSError as err:  # e.g. the disk filled up: every file is written whole or not at all
+        return _fail(f"cannot write the model uncertainties: {err}")
     return 0
 
 
@@ -212,7 +224,8 @@ def cmd_plot(args) -> int:
 
 def _add_smooth_option(parser) -> None:
     parser.add_argument("--smooth", type=float, default=2.0, metavar="SIGMA",
-                        help="Gaussian smoothing of the training curves, in grid points of 1%% of the x range (default 2; 0 = none)")
+                        help="Gaussian smoothing of the training curves: its std in grid points, 200 across the x range "
+                             "(about 0.5%% of it each; default 2; 0 = none)")
 
 
 def _check_smooth(args) -> None:

@@ -47,7 +47,7 @@ X_LABELS = {
 GRID_POINTS = 200
 DEFAULT_SMOOTHING = 2.0
 """Standard deviation of the Gaussian filter on the training-return curves, in grid points
-(1% of the x range each)."""
+(:data:`GRID_POINTS` across the x range: one is 1/199 of it, about 0.5%)."""
 
 
 @dataclass

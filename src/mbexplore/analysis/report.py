@@ -270,6 +270,7 @@ def build_report(
 ) -> Report:
     """The report's HTML and the numbers in it (``smoothing``: as :func:`make_figures`)."""
     figures = make_figures(runs, x_axis, reference, smoothing=smoothing)
+    other_tasks = {r.task for r in runs if thesis_task(r.task) not in THESIS_SETTINGS}
     tables = []
     parts = [
         "<!DOCTYPE html><html><head><meta charset=\"utf-8\">",
@@ -281,7 +282,10 @@ def build_report(
         "std and the interquartile mean with a 95% bootstrap interval over seeds (the IQM cuts a quarter of the "
         "seeds from each end, rounded down: with fewer than 4 seeds it is the mean). Marks are the thesis's, whose "
         "step count starts after the initial random trial: the training step shown adds that trial. "
-        + ("The thesis columns are its own runs at the same marks." if reference is not None else "")
+        + ("The thesis columns are its own runs at the same marks. " if reference is not None else "")
+        + (f"A task the thesis did not run ({', '.join(sorted(other_tasks))}) has its marks at "
+           f"{', '.join(f'{f:.0%}' for f in GENERIC_MARK_FRACTIONS)} of its longest run instead, each with the window "
+           "of 10% of the mark or one trial, whichever is longer." if other_tasks else "")
         + "</p>",
     ]
     for task, runs_by_agent in sorted(group_runs(runs).items()):
