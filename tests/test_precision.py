@@ -102,3 +102,39 @@ def test_bf16_planning_copy_follows_a_load_state_dict(through_parent):
         planned, _ = target._planning_ensemble(x)
     error = (planned.float() - expected).abs().max()
     assert error < 0.02 * expected.abs().max(), (error, expected.abs().max())  # bf16 rounding, not other weights
+
+
+@pytest.mark.parametrize(("native", "precision", "warned"), [
+    (False, "bf16", True), (True, "bf16", False), (None, "bf16", False), (False, "fp32", False), (False, "fp16", True),
+])
+def test_reduced_precision_on_a_cpu_that_emulates_it_is_warned_about(monkeypatch, native, precision, warned):
+    """bf16 / fp16 planning on a CPU without native matmuls of that dtype (e.g. an AVX2-only
+    CPU) is tens of times slower than fp32: building the planner says so."""
+    import warnings
+
+    from mbexplore.runner import build
+    from mbexplore.tasks import get_task
+
+    monkeypatch.setattr(build, "cpu_has_native_matmul", lambda p: native)
+    config = load_config("cartpole", preset="tiny", overrides=[f"planner.precision={precision}"])
+    task = get_task("cartpole", 200)
+    model = build.build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(0))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        build_mpc_agent(config, task, model, -np.ones(1), np.ones(1), torch.Generator().manual_seed(0))
+    messages = [str(w.message) for w in caught if issubclass(w.category, build.SlowPrecisionWarning)]
+    assert messages == ([f"planner.precision={precision} on this CPU is emulated (no native {precision} matmul: "
+                         f"{'AVX512-BF16 or AMX' if precision == 'bf16' else 'AVX512-FP16 or AMX-FP16'}) and plans "
+                         "tens of times slower than fp32; use planner.precision=fp32 here"] if warned else [])
+
+
+def test_the_cli_prints_the_precision_warning_as_one_line(monkeypatch, tmp_path, capsys):
+    from mbexplore.cli import main
+    from mbexplore.runner import build
+
+    monkeypatch.setattr(build, "cpu_has_native_matmul", lambda p: False)
+    assert main(["train", "cartpole", "--preset", "tiny", "--steps", "60", "--quiet", "--out", str(tmp_path / "run"),
+                 "planner.precision=bf16", "device=cpu"]) == 0
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines and all(line.startswith("mbexplore: warning: planner.precision=bf16 on this CPU is emulated")
+                         for line in lines), lines

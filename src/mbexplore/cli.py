@@ -17,9 +17,11 @@ import importlib
 import signal
 import sys
 import threading
+import warnings
 from pathlib import Path
 
-from mbexplore.config import AGENTS, DEVICES, ConfigError, ExperimentConfig, device_argument, load_config, task_presets
+from mbexplore.config import (AGENTS, DEVICES, ConfigError, ExperimentConfig, MbexploreWarning, device_argument,
+                              load_config, task_presets)
 from mbexplore.runner.allocator import keep_freed_memory
 
 
@@ -235,11 +237,23 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"unrecognized arguments: {' '.join(unknown)} (see {where} --help)")
     if extra:
         args.items = list(args.items) + extra
+    warnings.showwarning = _show_warning
     handlers = {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}
     handler = handlers.get(args.command) or args.handler
     keep_freed_memory()  # planning reuses freed memory instead of refaulting it (runner/allocator.py)
     with terminate_as_interrupt():
         return handler(args)
+
+
+_default_show_warning = warnings.showwarning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """mbexplore's own warnings as one line, without the source location meant for developers."""
+    if issubclass(category, MbexploreWarning):
+        print(f"mbexplore: warning: {message}", file=sys.stderr if file is None else file)
+    else:
+        _default_show_warning(message, category, filename, lineno, file, line)
 
 
 @contextlib.contextmanager

@@ -60,6 +60,11 @@ class ConfigError(ValueError):
     """A configuration problem, stated in one line for the user."""
 
 
+class MbexploreWarning(UserWarning):
+    """Something the user should know that does not stop a command; the CLI prints it as
+    one ``mbexplore: warning: ...`` line."""
+
+
 class _Section(BaseModel):
     # inf / nan are no learning rate, bound or weight: refused where they enter.
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)

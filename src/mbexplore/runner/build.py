@@ -6,10 +6,13 @@ uncertainty) and the benchmarks build exactly the parts training used.
 
 from __future__ import annotations
 
+import platform
+import warnings
+
 import numpy as np
 import torch
 
-from mbexplore.config import ExperimentConfig
+from mbexplore.config import ExperimentConfig, MbexploreWarning
 from mbexplore.models import DynamicsModel, EnsembleTrainer, GaussianEnsemble
 from mbexplore.planning import CEMOptimizer, ICEMOptimizer, MPCAgent, TrajectorySampler
 from mbexplore.planning.trajectory_sampling import StepObjective
@@ -18,6 +21,36 @@ from mbexplore.tasks.base import RewardFn
 
 
 PLANNING_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+class SlowPrecisionWarning(MbexploreWarning):
+    """Reduced-precision planning asked for on a CPU without native matmuls of that dtype."""
+
+
+def cpu_has_native_matmul(precision: str) -> bool | None:
+    """Whether oneDNN runs ``precision`` ("bf16" / "fp16") matmuls natively on this x86 CPU
+    (bf16: AVX512-BF16 or AMX; fp16: AVX512-FP16 or AMX-FP16); None where unknown
+    (another architecture, or a torch without the check).
+
+    Without them torch emulates the dtype: measured on a 2-core AVX2 AMD EPYC, a
+    bf16 bmm of 10 x 700 x 224 by 224 x 224 took 226 ms against 4.4 ms in fp32.
+    """
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    check = {"bf16": "_is_mkldnn_bf16_supported", "fp16": "_is_mkldnn_fp16_supported"}.get(precision)
+    try:
+        return bool(getattr(torch.ops.mkldnn, check)())
+    except (AttributeError, RuntimeError, TypeError):
+        return None
+
+
+def warn_if_precision_is_slow(precision: str, device: torch.device) -> None:
+    """A :class:`SlowPrecisionWarning` when ``planner.precision`` would be emulated on this CPU."""
+    if precision != "fp32" and device.type == "cpu" and cpu_has_native_matmul(precision) is False:
+        warnings.warn(SlowPrecisionWarning(
+            f"planner.precision={precision} on this CPU is emulated (no native {precision} matmul: "
+            f"{'AVX512-BF16 or AMX' if precision == 'bf16' else 'AVX512-FP16 or AMX-FP16'}) and plans tens of "
+            "times slower than fp32; use planner.precision=fp32 here"), stacklevel=3)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -95,6 +128,7 @@ def build_mpc_agent(
     """MPC with CEM over trajectory-sampled returns; ``reward_fn`` defaults to the task's."""
     p = config.planner
     device = model.delta_mask.device
+    warn_if_precision_is_slow(p.precision, device)
     model.set_planning_dtype(PLANNING_DTYPES[p.precision])
     sampler = TrajectorySampler(
         model,
