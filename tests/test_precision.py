@@ -116,12 +116,14 @@ def test_reduced_precision_on_a_cpu_that_emulates_it_is_warned_about(monkeypatch
     from mbexplore.tasks import get_task
 
     monkeypatch.setattr(build, "cpu_has_native_matmul", lambda p: native)
+    monkeypatch.setattr(build, "_PRECISIONS_WARNED_ABOUT", set())
     config = load_config("cartpole", preset="tiny", overrides=[f"planner.precision={precision}"])
     task = get_task("cartpole", 200)
     model = build.build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(0))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        build_mpc_agent(config, task, model, -np.ones(1), np.ones(1), torch.Generator().manual_seed(0))
+        for _ in range(2):  # a run builds several planners: said once
+            build_mpc_agent(config, task, model, -np.ones(1), np.ones(1), torch.Generator().manual_seed(0))
     messages = [str(w.message) for w in caught if issubclass(w.category, build.SlowPrecisionWarning)]
     assert messages == ([f"planner.precision={precision} on this CPU is emulated (no native {precision} matmul: "
                          f"{'AVX512-BF16 or AMX' if precision == 'bf16' else 'AVX512-FP16 or AMX-FP16'}) and plans "
@@ -133,8 +135,8 @@ def test_the_cli_prints_the_precision_warning_as_one_line(monkeypatch, tmp_path,
     from mbexplore.runner import build
 
     monkeypatch.setattr(build, "cpu_has_native_matmul", lambda p: False)
+    monkeypatch.setattr(build, "_PRECISIONS_WARNED_ABOUT", set())
     assert main(["train", "cartpole", "--preset", "tiny", "--steps", "60", "--quiet", "--out", str(tmp_path / "run"),
                  "planner.precision=bf16", "device=cpu"]) == 0
     lines = capsys.readouterr().err.strip().splitlines()
-    assert lines and all(line.startswith("mbexplore: warning: planner.precision=bf16 on this CPU is emulated")
-                         for line in lines), lines
+    assert len(lines) == 1 and lines[0].startswith("mbexplore: warning: planner.precision=bf16 on this CPU is emulated"), lines

@@ -44,9 +44,16 @@ def cpu_has_native_matmul(precision: str) -> bool | None:
         return None
 
 
+_PRECISIONS_WARNED_ABOUT: set[str] = set()
+
+
 def warn_if_precision_is_slow(precision: str, device: torch.device) -> None:
-    """A :class:`SlowPrecisionWarning` when ``planner.precision`` would be emulated on this CPU."""
-    if precision != "fp32" and device.type == "cpu" and cpu_has_native_matmul(precision) is False:
+    """A :class:`SlowPrecisionWarning` when ``planner.precision`` would be emulated on this CPU
+    (once per process and precision: a run builds several planners)."""
+    if precision in _PRECISIONS_WARNED_ABOUT or precision == "fp32" or device.type != "cpu":
+        return
+    if cpu_has_native_matmul(precision) is False:
+        _PRECISIONS_WARNED_ABOUT.add(precision)
         warnings.warn(SlowPrecisionWarning(
             f"planner.precision={precision} on this CPU is emulated (no native {precision} matmul: "
             f"{'AVX512-BF16 or AMX' if precision == 'bf16' else 'AVX512-FP16 or AMX-FP16'}) and plans tens of "
