@@ -341,6 +341,33 @@ def test_a_run_object_interrupted_inside_a_step_is_refused_and_the_run_resumes_e
     assert _rows(run_dir) == _rows(reference)
 
 
+def test_a_run_object_interrupted_in_its_until_save_is_refused_as_interrupted_and_resumes_exactly(tmp_path):
+    """Ctrl-C inside the save that --until makes (after the state, before status.json) is no other
+    process: run() again says the object was interrupted, and resume_run continues exactly."""
+    from mbexplore.runner.api import resume_run, start_run
+    from mbexplore.runner.loop import RunInterrupted
+
+    reference = tmp_path / "reference"
+    start_run(_tiny_config(), reference).run(progress=False)
+    run_dir = tmp_path / "run"
+    run = start_run(_tiny_config(), run_dir)
+    write_status = run.run_dir.write_status
+
+    def interrupted_at_205(status, **fields):
+        if fields.get("env_step") == 205:
+            raise KeyboardInterrupt
+        write_status(status, **fields)
+
+    run.run_dir.write_status = interrupted_at_205
+    with pytest.raises(KeyboardInterrupt):
+        run.run(progress=False, until=205)
+    run.run_dir.write_status = write_status
+    with pytest.raises(RunInterrupted, match=r"interrupted inside step 205, .*last save \(step 205\)"):
+        run.run(progress=False)
+    resume_run(run_dir).run(progress=False)
+    assert _rows(run_dir) == _rows(reference)
+
+
 def test_atomic_writes_keep_the_users_umask_and_leave_nothing_behind(tmp_path, monkeypatch):
     from mbexplore.runner import run_dir as run_dir_module
 

@@ -227,7 +227,11 @@ class TrainingRun:
                         self.interrupted_in_step = step
                         raise
                 if 0 < self.env_step < cfg.num_steps and self.state_saved_at_step != self.env_step:
-                    self.save_checkpoint(model_snapshot=False)
+                    try:
+                        self.save_checkpoint(model_snapshot=False)
+                    except BaseException:  # a save cut short (Ctrl-C) leaves this object as a step would
+                        self.interrupted_in_step = self.env_step
+                        raise
             finally:
                 bar.close()
             if self.env_step >= cfg.num_steps:
