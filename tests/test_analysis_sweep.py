@@ -212,7 +212,7 @@ def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, mo
          "'seed=5' cannot be an override in a sweep: its seeds are --seeds"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "task=reacher"], "'task=reacher' cannot be an override"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--steps", "9", "train.num_steps=20"],
-         "--steps 9 and the override 'train.num_steps=20' both set train.num_steps"),
+         "train.num_steps is set twice, as 'train.num_steps=9' and 'train.num_steps=20'; --steps N is"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--workers", "2"],
          "--workers applies to --backend local"),
     ],

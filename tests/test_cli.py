@@ -30,9 +30,11 @@ TINY = ["--preset", "tiny", "--quiet"]
         (["train", "cartpole", "--threads", "0"], "--threads must be >= 1"),
         (["train", "cartpole", "seed=true"], "seed: expected an integer, not a boolean"),
         (["train", "cartpole", "planner.precision=false"], "expected one of: fp32, bf16, fp16, not a boolean"),
-        (["train", "cartpole", "--seed", "3", "seed=5"], "--seed 3 and the override 'seed=5' both set seed"),
-        (["train", "cartpole", "--steps", "9", "train.num_steps=20"], "--steps 9 and the override 'train.num_steps=20'"),
-        (["train", "cartpole", "--device", "cpu", "device=auto"], "--device cpu and the override 'device=auto'"),
+        (["train", "cartpole", "--seed", "3", "seed=5"], "seed is set twice, as 'seed=3' and 'seed=5'; --seed N is seed=N"),
+        (["train", "cartpole", "--steps", "9", "train.num_steps=20"],
+         "train.num_steps is set twice, as 'train.num_steps=9' and 'train.num_steps=20'; --steps N is"),
+        (["train", "cartpole", "--device", "cpu", "device=auto"], "device is set twice, as 'device=cpu' and 'device=auto'"),
+        (["train", "cartpole", "planner.horizon=5", "planner.horizon=6"], "planner.horizon is set twice"),
     ],
 )
 def test_bad_input_exits_nonzero_with_one_line_and_no_run_dir(cli, tmp_path, args, fragment):

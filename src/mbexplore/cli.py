@@ -101,12 +101,7 @@ def _split_items(items: list[str]) -> tuple[str | None, list[str]]:
 def _config_from_args(args, task: str, overrides: list[str]) -> ExperimentConfig:
     from mbexplore.tasks import TASKS
 
-    # An option and an override of the same key would leave one of them silently unused.
-    overridden = {item.partition("=")[0].lstrip("+~"): item.partition("=")[2] for item in overrides}
-    for flag, key in (("--seed", "seed"), ("--steps", "train.num_steps"), ("--device", "device")):
-        value = getattr(args, flag[2:], None)
-        if value is not None and key in overridden:
-            raise ConfigError(f"{flag} {value} and the override '{key}={overridden[key]}' both set {key}: give one of them")
+    # The options become overrides of their keys; one also given as key=value is refused there.
     extra = list(overrides)
     if getattr(args, "seed", None) is not None:
         extra.insert(0, f"seed={args.seed}")

@@ -237,14 +237,28 @@ def _load_yaml(text: str, where: str) -> dict[str, Any]:
     return data
 
 
+OPTION_OF_KEY = {"seed": "--seed", "train.num_steps": "--steps", "device": "--device"}
+"""Settings the commands also take as options, which they pass on as the override ``key=N``."""
+
+
 def parse_overrides(overrides: list[str]) -> dict[str, Any]:
-    """Turn ``["planner.horizon=20", ...]`` into a nested dict (values parsed as YAML)."""
+    """Turn ``["planner.horizon=20", ...]`` into a nested dict (values parsed as YAML).
+
+    A key given twice is refused, not decided by order: with an option that sets it
+    too (``--seed 3 seed=5``), one of the two would be silently unused.
+    """
+    given: dict[str, str] = {}
     for item in overrides:
         if not _OVERRIDE.match(item):
             raise ConfigError(
                 f"malformed override '{item}': expected key=value with a dotted key, "
                 "e.g. planner.horizon=20"
             )
+        key = item.partition("=")[0]
+        if key in given:
+            option = f"; {OPTION_OF_KEY[key]} N is {key}=N" if key in OPTION_OF_KEY else ""
+            raise ConfigError(f"{key} is set twice, as '{given[key]}' and '{item}'{option}: give it once")
+        given[key] = item
     try:
         return OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)))  # type: ignore[return-value]
     except OmegaConfBaseException as err:

@@ -191,11 +191,8 @@ def plan_sweep(
         if agent not in AGENTS:
             raise AnalysisError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
     for item in overrides:
-        key = item.partition("=")[0].strip().lstrip("+~")
-        if key == "seed":
+        if item.partition("=")[0].strip() == "seed":
             raise AnalysisError(f"'{item}' cannot be an override in a sweep: its seeds are --seeds, one run each")
-        if key == "train.num_steps" and steps is not None:
-            raise AnalysisError(f"--steps {steps} and the override '{item}' both set train.num_steps: give one of them")
     root = Path(out).resolve()
     _require_folder(root, "--out")
     extra = ([f"train.num_steps={steps}"] if steps is not None else []) + list(overrides)

@@ -120,7 +120,6 @@ class DynamicsModel(nn.Module):
         self.weights_changed()
         return result
 
-
     @property
     def _planning_ensemble(self) -> GaussianEnsemble | FoldedBiasEnsemble:
         """What planning runs: the reduced-precision copy, or the fp32 ensemble itself."""

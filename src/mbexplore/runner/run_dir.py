@@ -35,6 +35,7 @@ import csv
 import io
 import json
 import os
+import re
 import secrets
 import shutil
 import socket
@@ -73,6 +74,11 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+_TOKEN_BYTES = 6
+_TEMPORARY = re.compile(rf"^\.(?P<target>.+)\.[0-9a-f]{{{2 * _TOKEN_BYTES}}}\.tmp$")
+"""``.<name>.<hex token>.tmp``: the names :func:`_create_temporary_beside` gives."""
+
+
 def _create_temporary_beside(path: Path) -> tuple[int, Path]:
     """Create a new, empty file next to ``path`` under a random name; returns (fd, its path).
 
@@ -83,7 +89,7 @@ def _create_temporary_beside(path: Path) -> tuple[int, Path]:
     """
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
     for _ in range(100):
-        candidate = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        candidate = path.parent / f".{path.name}.{secrets.token_hex(_TOKEN_BYTES)}.tmp"
         try:
             return os.open(candidate, flags, 0o666), candidate
         except FileExistsError:
@@ -91,12 +97,11 @@ def _create_temporary_beside(path: Path) -> tuple[int, Path]:
     raise FileExistsError(f"could not create a temporary file beside {path}")
 
 
-def _is_write_temporary(path: Path) -> bool:
-    """Whether ``path`` is a temporary of :func:`_create_temporary_beside` (``.<name>.<12 hex>.tmp``),
-    which a process killed during an atomic write leaves behind."""
-    name = path.name
-    return name.startswith(".") and name.endswith(".tmp") and len(name) > 18 and name[-17] == "." and all(
-        c in "0123456789abcdef" for c in name[-16:-4])
+def write_temporary_target(path: Path) -> str | None:
+    """The file name a temporary of :func:`_create_temporary_beside` was for (what a process
+    killed during an atomic write leaves behind), or None when ``path`` is no such temporary."""
+    match = _TEMPORARY.match(path.name)
+    return match["target"] if match else None
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -342,7 +347,8 @@ class RunDirectory:
             if not folder.is_dir():
                 continue
             for p in folder.iterdir():
-                if _is_write_temporary(p) and is_ours(p.name[1:-17]):
+                target = write_temporary_target(p)
+                if target is not None and is_ours(target):
                     p.unlink(missing_ok=True)
                     removed.append(p)
         return removed
@@ -389,7 +395,7 @@ class RunDirectory:
         (or while writing its first config.yaml) leaves, and counts as an empty
         folder (a run may start there)."""
         return self.path.is_dir() and any(
-            p != self.lock_path and not _is_write_temporary(p) for p in self.path.iterdir()
+            p != self.lock_path and write_temporary_target(p) is None for p in self.path.iterdir()
         )
 
     def trainer(self) -> str | None:
