@@ -113,7 +113,8 @@ def test_the_d_unc_interval_follows_the_eps_in_force_at_the_collection(tmp_path)
     directory = RunDirectory(tmp_path / "run")
     directory.path.mkdir()
     config = load_config("cartpole", "explore-random", preset="tiny",
-                         overrides=[*SMALL, "train.num_steps=10000000"])  # so the cap num_steps / 10 never binds
+                         overrides=[*(o for o in SMALL if not o.startswith("train.num_steps=")),
+                                    "train.num_steps=10000000"])  # so the cap num_steps / 10 never binds
     TrainingRun(config, directory).run(progress=False, until=460)
     rows = _rows(directory.path / "uncertainty.csv")
     refreshed = [i for i, r in enumerate(rows) if r["d_unc_refreshed"] == "1"]
