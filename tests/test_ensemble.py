@@ -326,3 +326,27 @@ def test_repeated_weights_follow_training_and_loading(torch_threads):
     refreshed, plain = split_and_plain()
     assert not torch.allclose(refreshed, first)
     torch.testing.assert_close(refreshed, plain, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("out_size", [2, 4, 8, 9])
+def test_inference_forward_with_a_narrow_head_equals_the_training_forward(out_size):
+    """The inference forward, whose head runs zero-padded to NARROW_HEAD_WIDTH columns when it
+    is narrower (out_size 2, 4: heads of 4 and 8 columns), gives the autograd forward's outputs
+    with their own shapes, for all members and a subset (a wrong slice of the padded head fails)."""
+    from mbexplore.models.ensemble import NARROW_HEAD_WIDTH
+
+    ensemble = _ensemble(seed=3, in_size=5, out_size=out_size, ensemble_size=5, hidden_size=32)
+    with torch.no_grad():
+        for layer in [*ensemble.hidden, ensemble.head]:
+            layer.bias.normal_(generator=torch.Generator().manual_seed(4))
+    x = torch.randn(5, 300, 5, generator=torch.Generator().manual_seed(5))
+    subset = torch.tensor([4, 0])
+    reference = ensemble(x)  # grad enabled: the training path
+    sub_reference = ensemble(x[:2], subset)
+    with torch.inference_mode():
+        planned = ensemble(x)
+        sub_planned = ensemble(x[:2], subset)
+    assert (2 * out_size < NARROW_HEAD_WIDTH) == (out_size < 8)
+    for got, want in [*zip(planned, reference), *zip(sub_planned, sub_reference)]:
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want.detach(), rtol=1e-5, atol=1e-6)

@@ -87,6 +87,7 @@ class DynamicsModel(nn.Module):
         self.planning_dtype = torch.float32
         self._planning_copy: list[FoldedBiasEnsemble] = []
         self._planning_workspace = ForwardWorkspace()
+        self._last_inverse: tuple[torch.Tensor, torch.Tensor] | None = None  # see _inverse_dealing
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
         self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
         # Per-dim std of the training targets (set by the trainer). With
@@ -233,9 +234,23 @@ class DynamicsModel(nn.Module):
     def member_of_particle(self, assignment: torch.Tensor, num_particles: int) -> torch.Tensor:
         """Which member (index into all B) steps each particle under ``assignment``: (N,)."""
         group = assignment.numel() // self.num_elites
+        return self.elites[self._inverse_dealing(assignment)[:num_particles] // group]
+
+    def _inverse_dealing(self, assignment: torch.Tensor) -> torch.Tensor:
+        """The inverse permutation of a dealing: ``slot[assignment[j]] = j``, (padded,).
+
+        ``fixed_model`` planning passes one dealing to all horizon steps of an
+        evaluation, so the last inverse is kept and reused while the same tensor
+        object comes again (a dealing is never changed in place; the planner's
+        are inference tensors, which have no version counter to check).
+        """
+        cached = self._last_inverse
+        if cached is not None and cached[0] is assignment:
+            return cached[1]
         slot = torch.empty_like(assignment)
-        slot[assignment] = torch.arange(assignment.numel(), device=assignment.device)
-        return self.elites[slot[:num_particles] // group]
+        slot.index_copy_(0, assignment, torch.arange(assignment.numel(), device=assignment.device))
+        self._last_inverse = (assignment, slot)
+        return slot
 
     def step(
         self,
@@ -297,13 +312,15 @@ class DynamicsModel(nn.Module):
             padded = assignment.numel()
             if padded > n:
                 x = torch.cat([x, x.new_zeros(padded - n, x.shape[1])])
-            grouped = x[assignment].view(self.num_elites, padded // self.num_elites, x.shape[1])
+            # index_select, not x[assignment]: the same rows, 3-4x faster on a CPU
+            # (7,000 x 6 fp32: 47 against 138 us; scattering the outputs back
+            # with `mean[assignment] = ...` took 259 us, the gather below 59 us).
+            grouped = x.index_select(0, assignment).view(self.num_elites, padded // self.num_elites, x.shape[1])
             mean_g, logvar_g = self._plan_forward(grouped, self._elite_members())
-            mean = torch.empty(padded, self.obs_dim, dtype=mean_g.dtype, device=mean_g.device)
-            logvar = torch.empty_like(mean)
-            mean[assignment] = mean_g.reshape(padded, self.obs_dim)
-            logvar[assignment] = logvar_g.reshape(padded, self.obs_dim)
-            mean, logvar = mean[:n], logvar[:n]
+            # Grouped row j holds particle assignment[j]: particle i is row slot[i].
+            slot = self._inverse_dealing(assignment)[:n]
+            mean = mean_g.reshape(padded, self.obs_dim).index_select(0, slot)
+            logvar = logvar_g.reshape(padded, self.obs_dim).index_select(0, slot)
         noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         prediction = mean + torch.exp(0.5 * logvar) * noise
         return self.to_next_obs(obs, prediction), disagreement

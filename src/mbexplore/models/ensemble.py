@@ -34,6 +34,15 @@ def soft_clamp_logvar(raw_logvar: torch.Tensor, min_logvar: torch.Tensor, max_lo
     return min_logvar + F.softplus(logvar - min_logvar)
 
 
+NARROW_HEAD_WIDTH = 16
+"""An output head narrower than this many columns (cart-pole's 2 x 4) runs its CPU
+inference matmul zero-padded to this width. Measured on a 2-core AVX2 AMD EPYC, fp32,
+2 threads, 200-unit input: 10 x 700 rows to 8 columns 1.42 ms, to 16 columns 0.50 ms
+(5 x 3,500 rows: 3.01 against 1.10 ms); at half-cheetah's 36 columns, padding to 48
+was slower (1.11 against 1.18 ms), so wider heads keep their width. The padded
+outputs are the same dot products, summed in the kernel's order for the wider
+matrix, so they may differ from the unpadded matmul's in the last bits."""
+
 MIN_BLOCK_ROWS = 64
 """Smallest row block :func:`thread_balanced_blocks` cuts a member's rows into."""
 
@@ -258,7 +267,14 @@ class GaussianEnsemble(nn.Module):
         # Each member's rows in `blocks` row blocks, so the matmuls keep every
         # CPU thread busy (thread_balanced_blocks); the same rows, the same values.
         blocks = thread_balanced_blocks(batch, rows) if x.device.type == "cpu" else 1
-        *hidden, head = self._inference_weights(members, blocks)
+        *hidden, (head_weight, head_bias) = self._inference_weights(members, blocks)
+        outputs = head_weight.shape[-1]
+        if x.device.type == "cpu" and outputs < NARROW_HEAD_WIDTH:
+            # Zero columns up to NARROW_HEAD_WIDTH: the CPU matmul is ~3x faster
+            # with them than at the head's own width (see NARROW_HEAD_WIDTH);
+            # the extra outputs are zeros and are sliced off.
+            head_weight = F.pad(head_weight, (0, NARROW_HEAD_WIDTH - outputs))
+            head_bias = F.pad(head_bias, (0, NARROW_HEAD_WIDTH - outputs))
         matrices, block_rows = batch * blocks, rows // blocks
         buffers = None
         if workspace is not None:
@@ -276,8 +292,10 @@ class GaussianEnsemble(nn.Module):
                 h = torch.bmm(h, weight, out=out)
                 h += bias
             h = self.activation(h) if isinstance(self.activation, nn.ELU) else _INPLACE[type(self.activation)](h)
-        out = torch.baddbmm(head[1], h, head[0])
-        return out if blocks == 1 else out.view(batch, rows, out.shape[-1])
+        out = torch.baddbmm(head_bias, h, head_weight)
+        if blocks > 1:
+            out = out.view(batch, rows, out.shape[-1])
+        return out if out.shape[-1] == outputs else out[..., :outputs]
 
     def _inference_weights(self, members: torch.Tensor | None, blocks: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Each layer's (weight, bias) for an inference forward over ``members`` in ``blocks``
