@@ -19,7 +19,11 @@ our resolved config, so ``--override`` changes both sides alike; a setting
 that plan_step.py cannot reproduce stops the script.
 
 Reports each of our planners' median, mbrl-lib's PETS median and the ratio
-mbrl-lib time / our time (above 1: we are faster).
+mbrl-lib time / our time (above 1: we are faster); and for each planner the
+machine's floor: its model evaluations per step (counted) at the plain matmul
+and activation rates measured in the same run, so a ratio target above
+``mbrl-lib / floor`` cannot be met on this machine by any planner computing
+the same evaluations.
 """
 
 from __future__ import annotations
@@ -149,12 +153,17 @@ def compare_task(task: Task, args, python: Path, ps_args: argparse.Namespace) ->
                     theirs_times += out["results"][0]["step_times_s"]
             print(f"{task.name}: round {r + 1}/{args.rounds} done", file=sys.stderr)
 
+        # After the timed rounds (each count makes one untimed act()): the machine's floor for
+        # the evaluations each planner makes (planning_speed.planning_floor).
+        floors = {case.label: ps.planning_floor(case, ps.count_model_evaluations(case)) for case in cases}
+
     theirs = benchlib.summarize(theirs_times)
     rows, report_rows = [], []
     pets_by_precision = {c.precision: c for c in cases if c.agent == "pets"}
     for case in cases:
         ours = benchlib.summarize(case.times)
         ratio = theirs["median_s"] / ours["median_s"]
+        floor = floors[case.label]
         target = TARGETS.get((case.agent, case.precision))
         vs_pets = pets_by_precision.get(case.precision)
         explore_over_pets = (ours["median_s"] / benchlib.summarize(vs_pets.times)["median_s"]
@@ -163,11 +172,13 @@ def compare_task(task: Task, args, python: Path, ps_args: argparse.Namespace) ->
             case.agent, case.precision, benchlib.fmt_ms(ours["median_s"]), benchlib.fmt_ms(theirs["median_s"]),
             benchlib.fmt_ratio(ratio), "-" if target is None else f">= {target:g}x" if target > 1 else "> 1x",
             "-" if target is None else ("yes" if ratio >= target and (target > 1 or ratio > 1) else "no"),
-            benchlib.fmt_ratio(explore_over_pets),
+            benchlib.fmt_ratio(explore_over_pets), f"{floor['model_evaluations']:,}",
+            benchlib.fmt_ms(floor["floor_s"]), benchlib.fmt_ratio(ours["median_s"] / floor["floor_s"]),
+            benchlib.fmt_ratio(theirs["median_s"] / floor["floor_s"]),
         ])
         report_rows.append({"agent": case.agent, "precision": case.precision, "ours": ours,
                             "ours_step_times_s": case.times, "ratio_mbrl_over_ours": ratio,
-                            "target_ratio": target, "explore_over_pets": explore_over_pets})
+                            "target_ratio": target, "explore_over_pets": explore_over_pets, "floor": floor})
     p = cfg0.planner
     shape = f"{p.population_size} x {p.num_particles} x {p.horizon} x {p.num_iterations}"
     body = (
@@ -180,9 +191,14 @@ def compare_task(task: Task, args, python: Path, ps_args: argparse.Namespace) ->
         f"hydra {theirs_meta['hydra_version']})\n\n"
         + benchlib.markdown_table(
             ["ours", "precision", "ours median ms", "mbrl-lib PETS median ms", "mbrl-lib / ours",
-             "issue 6 target", "met", "explore / our pets"], rows)
+             "issue 6 target", "met", "explore / our pets", "model evals/step", "floor ms", "ours / floor",
+             "mbrl-lib / floor"], rows)
         + f"\n\nmbrl-lib PETS: median {benchlib.fmt_ms(theirs['median_s'])} ms, q1–q3 "
-          f"{benchlib.fmt_ms(theirs['q1_s'])}–{benchlib.fmt_ms(theirs['q3_s'])} ms over {theirs['n']} steps."
+          f"{benchlib.fmt_ms(theirs['q1_s'])}–{benchlib.fmt_ms(theirs['q3_s'])} ms over {theirs['n']} steps. "
+          "`floor`: the row's model evaluations per step (counted at the ensemble) at this machine's plain "
+          "matmul rate of that dtype plus its activations at the in-place activation's rate, nothing else "
+          "(planning_speed.planning_floor); `mbrl-lib / floor` on a pets row is the highest mbrl-lib / ours "
+          "ratio any planner making those evaluations could reach here."
     )
     report = {"task": task.name, "plan_step_flags": flags,
               "mbrl_lib": {**theirs, "step_times_s": theirs_times,

@@ -205,6 +205,71 @@ def build_planning_case(task: Task, agent: str, precision: str, data: dict, args
     return PlanningCase(task.name, agent, precision, cfg, device, mpc, data["obs"])
 
 
+def count_model_evaluations(case: PlanningCase) -> int:
+    """Model evaluations (one member on one row, padding rows included) of one ``act()``,
+    counted at the planning ensemble's forward as the planner calls it.
+
+    Exact for every optimizer (iCEM's shrinking population too) and every path:
+    PETS's dealt particles, the first model step's one row per candidate for all
+    members (``DynamicsModel.step``'s ``repeats``), the exploration planner's
+    all-member forwards. The act() it makes is not timed and advances the planner
+    like any other.
+    """
+    ensemble = case.mpc.sampler.model._planning_ensemble
+    # Both ensembles' forward() go through forward_unclamped(); the instance
+    # attribute shadows the method for this one call.
+    inner = ensemble.forward_unclamped
+    count = 0
+
+    def counting(x, *args, **kwargs):
+        nonlocal count
+        count += x.shape[0] * x.shape[1]
+        return inner(x, *args, **kwargs)
+
+    ensemble.forward_unclamped = counting
+    try:
+        case.act(1, record=False)
+    finally:
+        del ensemble.forward_unclamped
+    return count
+
+
+def planning_floor(case: PlanningCase, evaluations: int, reps: int = 30) -> dict:
+    """The fastest any planner computing the same ``evaluations`` could run on this machine.
+
+    Each evaluation's matmul FLOPs (2 * (in*h + (L-1)*h*h + h*2*out)) at the best rate
+    of a plain ``torch.mm`` of the planning dtype, (rows x h) times (h x h) for rows =
+    population x particles, 4,096 and 16,384 (small row counts run far below the
+    peak), plus its ``L * h`` activations at the in-place activation's best rate on
+    buffers of those sizes, all timed now. Sampling, rewards, the optimizer and
+    the bias add are left out, so no implementation of the same computation can be
+    faster; ``mbrl-lib / floor`` bounds the ratio to mbrl-lib any such planner can reach.
+    """
+    model = case.mpc.sampler.model
+    cfg = case.cfg
+    d = cfg.dynamics
+    in_size, out_size, h, layers = model.ensemble.in_size, model.ensemble.out_size, d.hidden_size, d.num_hidden_layers
+    flops_per_evaluation = 2 * (in_size * h + (layers - 1) * h * h + h * 2 * out_size)
+    dtype = PLANNING_DTYPES[case.precision]
+    gen = torch.Generator().manual_seed(cfg.seed)
+    w = torch.randn(h, h, generator=gen).to(device=case.device, dtype=dtype)
+    activate = _INPLACE.get(type(model.ensemble.activation), model.ensemble.activation)
+    mm_flops_per_s, activation_s_per_element = 0.0, math.inf
+    for rows in sorted({cfg.planner.population_size * cfg.planner.num_particles, 4096, 16384}):
+        a = torch.randn(rows, h, generator=gen).to(device=case.device, dtype=dtype)
+        buffer = torch.randn(rows, h, generator=gen).to(device=case.device, dtype=dtype)
+        with torch.inference_mode():
+            t_mm = statistics.median(time_call(lambda: torch.mm(a, w), reps, case.device))
+            t_act = statistics.median(time_call(lambda: activate(buffer), reps, case.device))
+        mm_flops_per_s = max(mm_flops_per_s, 2 * rows * h * h / t_mm)
+        activation_s_per_element = min(activation_s_per_element, t_act / (rows * h))
+    matmul_s = evaluations * flops_per_evaluation / mm_flops_per_s
+    activation_s = evaluations * layers * h * activation_s_per_element
+    return {"model_evaluations": evaluations, "flops_per_evaluation": flops_per_evaluation,
+            "mm_flops_per_s": mm_flops_per_s, "activation_s_per_element": activation_s_per_element,
+            "matmul_floor_s": matmul_s, "activation_floor_s": activation_s, "floor_s": matmul_s + activation_s}
+
+
 def run_planning(cases: list[PlanningCase], steps: int, warmup: int, rounds: int) -> None:
     for case in cases:
         case.act(warmup, record=False)
