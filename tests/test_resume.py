@@ -428,3 +428,25 @@ def test_a_run_made_by_another_process_while_this_one_builds_is_not_deleted(tmp_
         api.start_run(_tiny_config(), run_dir)
     assert RunDirectory(run_dir).status() == {"status": "finished", "env_step": 210, "episodes": 5}
     assert RunDirectory(run_dir).trainer() is None  # the lock was given back
+
+
+def test_resuming_a_finished_run_without_more_steps_leaves_it_finished(tmp_path):
+    """resume_run on a finished run that asks for no more steps does not mark it running (a caller
+    that never calls run() left it looking unfinished); run() returns the same summary and writes
+    no row; asked for more steps, it is running until they are done."""
+    from mbexplore.runner.api import resume_run, start_run
+    from mbexplore.runner.run_dir import RunDirectory
+
+    run_dir = tmp_path / "run"
+    config = _tiny_config()
+    first = start_run(config, run_dir).run(progress=False)
+    directory = RunDirectory(run_dir)
+    rows = _rows(run_dir)
+    resumed = resume_run(run_dir)
+    assert directory.status()["status"] == "finished"
+    again = resumed.run(progress=False)
+    assert again.env_steps == first.env_steps and _rows(run_dir) == rows
+    assert directory.status()["status"] == "finished"
+    longer = resume_run(run_dir, num_steps=config.train.num_steps + 20)
+    assert directory.status()["status"] == "running"
+    longer.close()

@@ -103,9 +103,13 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
             for log in (run.results, run.model_log, run.uncertainty_log):
                 log.path.unlink(missing_ok=True)
             shutil.rmtree(directory.tensorboard_dir, ignore_errors=True)
-        # The status first: a kill between the two leaves an extended run "running" at
-        # its old length (resumable), never "finished" under a config that asks for more.
-        directory.write_status("running", env_step=run.env_step, episodes=run.episode)
+        # A finished run resumed without more steps stays "finished": run() only
+        # returns its summary, and a caller that never calls it leaves no run
+        # looking unfinished.
+        if not (directory.is_finished() and run.env_step >= config.train.num_steps):
+            # The status first: a kill between the two leaves an extended run "running" at
+            # its old length (resumable), never "finished" under a config that asks for more.
+            directory.write_status("running", env_step=run.env_step, episodes=run.episode)
         write_config(directory, config)
     except BaseException:
         lock.release()
