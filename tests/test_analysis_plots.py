@@ -137,7 +137,7 @@ def test_figures_without_their_files_are_left_out(tmp_path):
 def test_plot_command_writes_png_and_pdf(run_root, tmp_path, capsys):
     out = tmp_path / "figures"
     assert main(["plot", str(run_root), "--out", str(out), "--x", "total", "--quiet"]) == 0
-    names = sorted(p.name for p in out.iterdir())
+    names = sorted(p.name for p in out.iterdir() if p.name != ".mbexplore-figures")
     kinds = ["checkpoint_evaluation", "epsilon", "model_uncertainty", "training_return", "transfer"]
     assert names == sorted(f"cartpole_{k}.{ext}" for k in kinds for ext in ("png", "pdf"))
     assert (out / "cartpole_training_return.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -234,3 +234,20 @@ def test_a_reward_variants_figures_have_file_names_without_a_colon(run_root):
     result = plot_training_return("halfcheetah:velocity_2", by_agent, "train", None, smoothing=0.0)
     assert result.name == "halfcheetah-velocity_2_training_return"
     assert "halfcheetah:velocity_2" in result.axes.get_title()  # people still read the task's own name
+
+
+def test_a_new_plot_removes_the_figures_an_earlier_plot_wrote_and_it_did_not(run_root, tmp_path, capsys):
+    """Plotting into the same folder again after the runs lost their evaluations and uncertainty
+    scores leaves only the current figures, not the earlier plot's as if current; files the plot
+    did not write stay."""
+    out = tmp_path / "figures"
+    assert main(["plot", str(run_root), "--out", str(out), "--quiet"]) == 0
+    (out / "notes.png").write_bytes(b"the user's own")
+    (out / "cartpole_epsilon_old.png").write_bytes(b"a look-alike the plot never wrote")
+    smaller = make_run_root(tmp_path / "runs2", evaluation=False, uncertainty=False)
+    assert main(["plot", str(smaller), "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    figures = sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".pdf"))
+    assert figures == sorted(["notes.png", "cartpole_epsilon_old.png"]
+                             + [f"cartpole_{k}.{ext}" for k in ("epsilon", "training_return") for ext in ("png", "pdf")])
+    assert "removed" in said and "cartpole_transfer.pdf" in said

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from mbexplore.analysis.runs import AnalysisError
+from mbexplore.runner.run_dir import atomic_write_text
 from mbexplore.config import DEVICES, ConfigError, device_argument
 
 
@@ -214,12 +215,35 @@ def cmd_plot(args) -> int:
         return _fail(f"the runs under {args.root} have no data to plot yet (no finished episode)")
     try:
         out.mkdir(parents=True, exist_ok=True)
+        earlier = _figures_written_before(out)
+        written = []
         for figure in figures:
-            figure.save(out)
+            written += [path.name for path in figure.save(out)]
             _say(args, f"wrote {out / figure.name}.png and .pdf")
+        # Figures an earlier `mbexplore plot` wrote here that this one did not (a task
+        # or a kind of data no longer under the root) would otherwise sit beside the
+        # new set as if current. Only files named in the list are removed.
+        for name in sorted(earlier - set(written)):
+            if (out / name).is_file():
+                (out / name).unlink()
+                _say(args, f"removed {out / name} (an earlier plot's; not in this one)")
+        atomic_write_text(out / FIGURE_LIST, "".join(f"{name}\n" for name in written))
     except OSError as err:  # e.g. the disk filled up: each figure is written whole or not at all
         return _fail(f"cannot write the figures to {out}: {err}")
     return 0
+
+
+FIGURE_LIST = ".mbexplore-figures"
+"""The file in a ``plot --out`` folder naming the figures the last plot wrote there."""
+
+
+def _figures_written_before(out: Path) -> set[str]:
+    """The figure file names the last ``mbexplore plot`` into ``out`` listed (plain names only)."""
+    try:
+        lines = (out / FIGURE_LIST).read_text().splitlines()
+    except (FileNotFoundError, UnicodeDecodeError):
+        return set()
+    return {name for name in lines if name and name == Path(name).name and name.endswith((".png", ".pdf"))}
 
 
 def _add_smooth_option(parser) -> None:
