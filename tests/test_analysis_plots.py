@@ -251,3 +251,22 @@ def test_a_new_plot_removes_the_figures_an_earlier_plot_wrote_and_it_did_not(run
     assert figures == sorted(["notes.png", "cartpole_epsilon_old.png"]
                              + [f"cartpole_{k}.{ext}" for k in ("epsilon", "training_return") for ext in ("png", "pdf")])
     assert "removed" in said and "cartpole_transfer.pdf" in said
+
+
+def test_uncertainty_scored_on_different_datasets_is_flagged(run_root, tmp_path, capsys):
+    """Model-uncertainty curves of runs scored on different random-policy datasets do not compare:
+    the figure says so in its title and as a warning (stderr for plot, the caption in the report);
+    runs scored on one dataset carry no warning."""
+    from mbexplore.analysis.report import build_report
+
+    figure = figures_by_kind(make_figures(discover_runs(run_root), "train", None))["model_uncertainty"]
+    assert figure.warnings == [] and "not comparable" not in figure.axes.get_title()
+    one = sorted(run_root.glob("cartpole/*/seed_*/checkpoint_uncertainty.csv"))[0]
+    one.write_text(one.read_text().replace("synthetic.npz", "elsewhere/other.npz"))
+    figure = figures_by_kind(make_figures(discover_runs(run_root), "train", None))["model_uncertainty"]
+    assert len(figure.warnings) == 1 and "elsewhere/other.npz" in figure.warnings[0]
+    assert "2 different datasets: not comparable" in figure.axes.get_title()
+    assert main(["plot", str(run_root), "--out", str(tmp_path / "figs"), "--quiet"]) == 0
+    assert "warning: cartpole_model_uncertainty: the runs were scored on 2 different" in capsys.readouterr().err
+    report = build_report(discover_runs(run_root), root=run_root, command="mbexplore report", reference=None)
+    assert "<strong>warning:</strong> the runs were scored on 2 different" in report.html

@@ -220,6 +220,8 @@ def cmd_plot(args) -> int:
         for figure in figures:
             written += [path.name for path in figure.save(out)]
             _say(args, f"wrote {out / figure.name}.png and .pdf")
+            for warning in figure.warnings:
+                print(f"mbexplore: warning: {figure.name}: {warning}", file=sys.stderr)
         # Figures an earlier `mbexplore plot` wrote here that this one did not (a task
         # or a kind of data no longer under the root) would otherwise sit beside the
         # new set as if current. Only files named in the list are removed.

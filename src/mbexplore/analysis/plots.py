@@ -93,6 +93,7 @@ class PlotResult:
     figure: Figure
     curves: list[Curve] = field(default_factory=list)
     bars: list[Bar] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # also drawn on the figure
 
     @property
     def axes(self):
@@ -331,6 +332,18 @@ def plot_model_uncertainty(
         ax.plot(curve.x, curve.mean, "o", color=agent_color(agent), markersize=3)
     if not result.curves:
         return None
+    datasets = set().union(*(run.uncertainty_datasets() for runs in runs_by_agent.values() for run in runs))
+    if len(datasets) > 1:
+        # Eq. 3.4 of one model differs from dataset to dataset: curves scored on
+        # different ones do not compare (`mbexplore uncertainty` scores a set of
+        # runs on one dataset per task; runs scored apart may not share it).
+        files = sorted({name for name, _ in datasets})
+        warning = (f"the runs were scored on {len(datasets)} different random-policy datasets "
+                   f"({', '.join(files)}), so their curves do not compare; score them together with "
+                   "`mbexplore uncertainty RUN_DIR...`")
+        result.warnings.append(warning)
+        ax.set_title(f"{ax.get_title()}\nscored on {len(datasets)} different datasets: not comparable",
+                     color="tab:red")
     if all(np.all(c.mean > 0) for c in result.curves):
         ax.set_yscale("log")
     _finish_legend(ax)

@@ -249,7 +249,9 @@ def _runs_table(runs: Sequence[RunRecord]) -> str:
 def _figure_html(figure: PlotResult) -> str:
     data = base64.b64encode(figure.png_bytes()).decode()
     return (f'<figure data-figure="{html.escape(figure.name)}"><img alt="{html.escape(figure.name)}" '
-            f'src="data:image/png;base64,{data}"><figcaption class="note">{html.escape(figure.name)}</figcaption></figure>')
+            f'src="data:image/png;base64,{data}"><figcaption class="note">{html.escape(figure.name)}'
+            + "".join(f"<br><strong>warning:</strong> {html.escape(w)}" for w in figure.warnings)
+            + "</figcaption></figure>")
 
 
 @dataclass

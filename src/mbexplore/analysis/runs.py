@@ -119,6 +119,11 @@ class RunRecord:
         rows = read_csv(self.path / "checkpoint_uncertainty.csv", CHECKPOINT_UNCERTAINTY_COLUMNS)
         return columns_as_arrays(rows, ("checkpoint", "model_uncertainty", "dataset_size"))
 
+    def uncertainty_datasets(self) -> set[tuple[str, str]]:
+        """The (dataset file, size) pairs this run's checkpoint uncertainties were scored on."""
+        rows = read_csv(self.path / "checkpoint_uncertainty.csv", CHECKPOINT_UNCERTAINTY_COLUMNS)
+        return {(row["dataset"], row["dataset_size"]) for row in rows}
+
     def training_steps(self) -> int:
         """Training-environment steps done so far (status.json, or the last episode's end)."""
         status = self.directory.status()
