@@ -242,8 +242,9 @@ def planning_floor(case: PlanningCase, evaluations: int, reps: int = 30) -> dict
     population x particles, 4,096 and 16,384 (small row counts run far below the
     peak), plus its ``L * h`` activations at the in-place activation's best rate on
     buffers of those sizes, all timed now. Sampling, rewards, the optimizer and
-    the bias add are left out, so no implementation of the same computation can be
-    faster; ``mbrl-lib / floor`` bounds the ratio to mbrl-lib any such planner can reach.
+    the bias add are left out, so no planner of the same computation built on torch's
+    kernels can be faster (a faster hand-written kernel could be); ``mbrl-lib / floor``
+    bounds the ratio to mbrl-lib any such planner can reach.
     """
     model = case.mpc.sampler.model
     cfg = case.cfg

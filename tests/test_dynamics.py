@@ -343,3 +343,26 @@ def test_repeats_must_divide_the_rows():
     model = _model()
     with pytest.raises(ValueError, match="groups of 4"):
         model.step(torch.zeros(6, OBS), torch.zeros(6, ACT), _gen(0), repeats=4)
+
+
+def test_the_cached_inverse_dealing_follows_each_dealing():
+    """The inverse dealing kept between steps is never used for another dealing: after steps with
+    dealings A, B and an in-place change of B (a normal tensor), and with an int32 copy of one,
+    each step equals a fresh model's step with that dealing alone."""
+    model = _model(propagation="fixed_model")
+    obs, act = _batch(12)
+
+    def fresh_step(assignment):
+        return _model(propagation="fixed_model").step(obs, act, _gen(5), assignment=assignment.clone())[0]
+
+    a = model.draw_assignment(12, _gen(0))
+    b = model.draw_assignment(12, _gen(1))
+    for dealing in (a, b, a, b):  # b last, so it is the cached one when it changes below
+        assert torch.equal(model.step(obs, act, _gen(5), assignment=dealing)[0], fresh_step(dealing))
+    b.copy_(b.flip(0))  # the same tensor object, changed in place
+    assert torch.equal(model.step(obs, act, _gen(5), assignment=b)[0], fresh_step(b))
+    assert torch.equal(model.step(obs, act, _gen(5), assignment=b.int())[0], fresh_step(b))
+    with torch.inference_mode():  # as the planner deals: inference tensors, no version counter
+        c = model.draw_assignment(12, _gen(2))
+        assert torch.equal(model.step(obs, act, _gen(5), assignment=c)[0], fresh_step(c))
+        assert torch.equal(model.step(obs, act, _gen(5), assignment=c)[0], fresh_step(c))

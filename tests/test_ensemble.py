@@ -328,12 +328,17 @@ def test_repeated_weights_follow_training_and_loading(torch_threads):
     torch.testing.assert_close(refreshed, plain, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("out_size", [2, 4, 8, 9])
-def test_inference_forward_with_a_narrow_head_equals_the_training_forward(out_size):
+def test_inference_forward_with_a_narrow_head_equals_the_training_forward(out_size, threads, torch_threads):
     """The inference forward, whose head runs zero-padded to NARROW_HEAD_WIDTH columns when it
     is narrower (out_size 2, 4: heads of 4 and 8 columns), gives the autograd forward's outputs
-    with their own shapes, for all members and a subset (a wrong slice of the padded head fails)."""
-    from mbexplore.models.ensemble import NARROW_HEAD_WIDTH
+    with their own shapes, for all members and a subset, unsplit (1 thread) and in row blocks
+    (2 threads) (a wrong slice of the padded head fails)."""
+    from mbexplore.models.ensemble import NARROW_HEAD_WIDTH, thread_balanced_blocks
+
+    torch_threads(threads)
+    assert thread_balanced_blocks(5, 300) == threads
 
     ensemble = _ensemble(seed=3, in_size=5, out_size=out_size, ensemble_size=5, hidden_size=32)
     with torch.no_grad():

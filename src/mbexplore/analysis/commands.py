@@ -216,6 +216,10 @@ def cmd_plot(args) -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
         earlier = _figures_written_before(out)
+        # Listed before any is written, so a plot that fails midway leaves every
+        # figure it may have written on the list for the next plot to clear.
+        coming = [f"{figure.name}.{fmt}" for figure in figures for fmt in ("png", "pdf")]
+        atomic_write_text(out / FIGURE_LIST, "".join(f"{name}\n" for name in sorted(earlier | set(coming))))
         written = []
         for figure in figures:
             written += [path.name for path in figure.save(out)]
@@ -389,7 +393,9 @@ def register(subparsers) -> None:
         description="Training return, epsilon, checkpoint uncertainty, checkpoint evaluation and transfer "
                     "figures for every task under RUN_ROOT.")
     plot.add_argument("root", metavar="RUN_ROOT")
-    plot.add_argument("--out", required=True, metavar="DIR")
+    plot.add_argument("--out", required=True, metavar="DIR",
+                      help="folder for the figures; the figures an earlier plot wrote there and this one does not "
+                           "are removed (one --out per run root)")
     _add_reference_options(plot)
     _add_smooth_option(plot)
     plot.add_argument("--quiet", action="store_true")

@@ -337,6 +337,9 @@ def plot_model_uncertainty(
         # Eq. 3.4 of one model differs from dataset to dataset: curves scored on
         # different ones do not compare (`mbexplore uncertainty` scores a set of
         # runs on one dataset per task; runs scored apart may not share it).
+        # Told apart by the file's absolute path and size as scoring recorded them
+        # (older files hold the path as given); a file removed and collected anew
+        # at the same path with the same size is not told apart.
         files = sorted({name for name, _ in datasets})
         warning = (f"the runs were scored on {len(datasets)} different random-policy datasets "
                    f"({', '.join(files)}), so their curves do not compare; score them together with "

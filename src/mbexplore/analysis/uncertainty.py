@@ -321,7 +321,8 @@ def _score_checkpoints(
             {
                 "checkpoint": step,
                 "model_uncertainty": model_uncertainty(model, dataset, where),
-                "dataset": str(dataset.path),
+                # Absolute, so runs scored from different working folders compare by it.
+                "dataset": str(dataset.path.resolve()),
                 "dataset_size": len(dataset),
             }
             for step, model in models[run.path]

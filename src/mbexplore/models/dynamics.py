@@ -87,7 +87,7 @@ class DynamicsModel(nn.Module):
         self.planning_dtype = torch.float32
         self._planning_copy: list[FoldedBiasEnsemble] = []
         self._planning_workspace = ForwardWorkspace()
-        self._last_inverse: tuple[torch.Tensor, torch.Tensor] | None = None  # see _inverse_dealing
+        self._last_inverse: tuple[torch.Tensor, int | None, torch.Tensor] | None = None  # see _inverse_dealing
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
         self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
         # Per-dim std of the training targets (set by the trainer). With
@@ -241,15 +241,18 @@ class DynamicsModel(nn.Module):
 
         ``fixed_model`` planning passes one dealing to all horizon steps of an
         evaluation, so the last inverse is kept and reused while the same tensor
-        object comes again (a dealing is never changed in place; the planner's
-        are inference tensors, which have no version counter to check).
+        object comes again, unchanged: a normal tensor's version counter tells an
+        in-place change; the planner's dealings are inference tensors, which have
+        none and which it never changes.
         """
+        version = None if assignment.is_inference() else assignment._version
         cached = self._last_inverse
-        if cached is not None and cached[0] is assignment:
-            return cached[1]
-        slot = torch.empty_like(assignment)
-        slot.index_copy_(0, assignment, torch.arange(assignment.numel(), device=assignment.device))
-        self._last_inverse = (assignment, slot)
+        if cached is not None and cached[0] is assignment and cached[1] == version:
+            return cached[2]
+        index = assignment.long()  # index_copy_ takes int64 indices only
+        slot = torch.empty_like(index)
+        slot.index_copy_(0, index, torch.arange(index.numel(), device=index.device))
+        self._last_inverse = (assignment, version, slot)
         return slot
 
     def step(

@@ -35,8 +35,8 @@ def soft_clamp_logvar(raw_logvar: torch.Tensor, min_logvar: torch.Tensor, max_lo
 
 
 NARROW_HEAD_WIDTH = 16
-"""An output head narrower than this many columns (cart-pole's 2 x 4) runs its CPU
-inference matmul zero-padded to this width. Measured on a 2-core AVX2 AMD EPYC, fp32,
+"""An output head narrower than this many columns (cart-pole's 2 x 4) runs its fp32 CPU
+inference matmul zero-padded to this width (other dtypes were not measured). Measured on a 2-core AVX2 AMD EPYC, fp32,
 2 threads, 200-unit input: 10 x 700 rows to 8 columns 1.42 ms, to 16 columns 0.50 ms
 (5 x 3,500 rows: 3.01 against 1.10 ms); at half-cheetah's 36 columns, padding to 48
 was slower (1.11 against 1.18 ms), so wider heads keep their width. The padded
@@ -269,7 +269,7 @@ class GaussianEnsemble(nn.Module):
         blocks = thread_balanced_blocks(batch, rows) if x.device.type == "cpu" else 1
         *hidden, (head_weight, head_bias) = self._inference_weights(members, blocks)
         outputs = head_weight.shape[-1]
-        if x.device.type == "cpu" and outputs < NARROW_HEAD_WIDTH:
+        if x.device.type == "cpu" and not fuse_bias and outputs < NARROW_HEAD_WIDTH:
             # Zero columns up to NARROW_HEAD_WIDTH: the CPU matmul is ~3x faster
             # with them than at the head's own width (see NARROW_HEAD_WIDTH);
             # the extra outputs are zeros and are sliced off.
