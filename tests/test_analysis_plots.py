@@ -270,3 +270,26 @@ def test_uncertainty_scored_on_different_datasets_is_flagged(run_root, tmp_path,
     assert "warning: cartpole_model_uncertainty: the runs were scored on 2 different" in capsys.readouterr().err
     report = build_report(discover_runs(run_root), root=run_root, command="mbexplore report", reference=None)
     assert "<strong>warning:</strong> the runs were scored on 2 different" in report.html
+
+
+def test_a_plot_failing_midway_leaves_its_figures_listed_for_the_next(run_root, tmp_path, monkeypatch, capsys):
+    """A plot that fails after writing some figures (a full disk) has listed them first, so the
+    next plot into that folder still removes those it does not make."""
+    from mbexplore.analysis.plots import PlotResult
+
+    out = tmp_path / "figures"
+    save = PlotResult.save
+
+    def save_then_fail(self, out_dir):
+        if self.kind == "transfer":
+            raise OSError(28, "No space left on device")
+        return save(self, out_dir)
+
+    monkeypatch.setattr(PlotResult, "save", save_then_fail)
+    assert main(["plot", str(run_root), "--out", str(out), "--quiet"]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert (out / "cartpole_checkpoint_evaluation.png").exists()
+    monkeypatch.setattr(PlotResult, "save", save)
+    smaller = make_run_root(tmp_path / "runs2", evaluation=False, uncertainty=False)
+    assert main(["plot", str(smaller), "--out", str(out), "--quiet"]) == 0
+    assert sorted(p.name for p in out.glob("*.png")) == ["cartpole_epsilon.png", "cartpole_training_return.png"]
