@@ -16,7 +16,10 @@ random actions in the real environment:
    ``(1 - eps) r + eps phi(disagreement)`` with eps = ``--epsilon``, so the
    all-member forward of eq. 3.1 runs at every model step), each in
    ``planner.precision`` fp32 and bf16. Everything is built from the preset
-   with ``load_config`` and ``runner.build``, as a training run builds it;
+   with ``load_config`` and ``runner.build``, as a training run builds it.
+   After the timed steps, each planner's model evaluations per step are
+   counted in one more act() and set against this machine's floor for them
+   (:func:`planning_floor`);
 2. model training time per epoch at the preset's batch size, on a 10k and a
    100k transition buffer of random data (one ``EnsembleTrainer.fit`` with
    ``num_epochs=1``, after one untimed fit on 1k transitions; the fit's whole
@@ -280,7 +283,7 @@ def run_planning(cases: list[PlanningCase], steps: int, warmup: int, rounds: int
             case.act(n)
 
 
-def planning_result(case: PlanningCase) -> dict:
+def planning_result(case: PlanningCase, floor: dict | None = None) -> dict:
     p = case.cfg.planner
     return {
         "task": case.task_name,
@@ -294,6 +297,7 @@ def planning_result(case: PlanningCase) -> dict:
         "iterations": p.num_iterations,
         "ensemble_size": case.cfg.dynamics.ensemble_size,
         "model_evals_per_step": evals_per_step(case.cfg, case.agent),
+        "floor": floor,
         "step_times_s": case.times,
         **benchlib.summarize(case.times),
     }
@@ -521,15 +525,19 @@ def planning_table(rows: list[dict]) -> str:
             r["task"], r["agent"], r["precision"],
             f"{r['population']}x{r['particles']}x{r['horizon']}x{r['iterations']} ({r['optimizer']})",
             "-" if r["model_evals_per_step"] is None else f"{r['model_evals_per_step']:,}",
+            f"{r['floor']['model_evaluations']:,}" if r.get("floor") else "-",
             benchlib.fmt_ms(r["median_s"]),
             f"{benchlib.fmt_ms(r['q1_s'])}–{benchlib.fmt_ms(r['q3_s'])}",
             benchlib.fmt_ms(r["min_s"]), r["n"],
             benchlib.fmt_ratio(r["median_s"] / pets["median_s"]) if pets and r["agent"] != "pets" else "-",
             benchlib.fmt_ratio(fp32["median_s"] / r["median_s"]) if fp32 and r["precision"] != "fp32" else "-",
+            benchlib.fmt_ms(r["floor"]["floor_s"]) if r.get("floor") else "-",
+            benchlib.fmt_ratio(r["median_s"] / r["floor"]["floor_s"]) if r.get("floor") else "-",
         ])
     return benchlib.markdown_table(
-        ["task", "agent", "precision", "pop x particles x horizon x iters", "model evals/step",
-         "median ms/step", "q1–q3 ms", "min ms", "steps", "time vs pets", "speed-up vs fp32"], out)
+        ["task", "agent", "precision", "pop x particles x horizon x iters", "model evals/step (product)",
+         "model evals/step (counted)", "median ms/step", "q1–q3 ms", "min ms", "steps", "time vs pets",
+         "speed-up vs fp32", "floor ms", "ours / floor"], out)
 
 
 def training_table(rows: list[dict]) -> str:
@@ -641,7 +649,8 @@ def main(argv=None) -> int:
         print(f"planning: {len(cases)} cases x ({args.warmup} warm-up + {args.steps} timed) act() calls",
               file=sys.stderr)
         run_planning(cases, args.steps, args.warmup, args.rounds)
-        report["planning"] = [planning_result(c) for c in cases]
+        # After the timed steps (each count makes one untimed act()): the floor of each case.
+        report["planning"] = [planning_result(c, planning_floor(c, count_model_evaluations(c))) for c in cases]
         for r in report["planning"]:
             print(f"  {r['task']}/{r['agent']}/{r['precision']}: {r['median_s'] * 1000:.1f} ms/step", file=sys.stderr)
         del cases
@@ -664,7 +673,11 @@ def main(argv=None) -> int:
     sections = []
     if report["planning"]:
         sections.append("Planning time per environment step (`MPCAgent.act`; explore = eps "
-                        f"{args.epsilon}, all-member disagreement fused into the rollout)\n\n"
+                        f"{args.epsilon}, all-member disagreement fused into the rollout). Model evaluations: "
+                        "the plain CEM product, and counted at the ensemble in one more act() (iCEM too; the "
+                        "first model step runs all members once per candidate); `floor`: the counted "
+                        "evaluations at this machine's best plain-matmul and activation rates with torch's "
+                        "kernels, nothing else (`planning_floor`)\n\n"
                         + planning_table(report["planning"]))
     if report["training"]:
         sections.append("Model training, one epoch (`EnsembleTrainer.fit`, num_epochs=1, random data)\n\n"
