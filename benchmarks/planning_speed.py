@@ -237,14 +237,14 @@ def count_model_evaluations(case: PlanningCase) -> int:
     return count
 
 
-def planning_floor(case: PlanningCase, evaluations: int, reps: int = 30) -> dict:
+def planning_floor(case: PlanningCase, evaluations: int, reps: int = 50) -> dict:
     """The fastest any planner computing the same ``evaluations`` could run on this machine.
 
     Each evaluation's matmul FLOPs (2 * (in*h + (L-1)*h*h + h*2*out)) at the best rate
     of a plain ``torch.mm`` of the planning dtype, (rows x h) times (h x h) for rows =
     population x particles, 4,096 and 16,384 (small row counts run far below the
     peak), plus its ``L * h`` activations at the in-place activation's best rate on
-    buffers of those sizes, all timed now. Sampling, rewards, the optimizer and
+    buffers of those sizes, all timed now (the fastest of ``reps`` repetitions each). Sampling, rewards, the optimizer and
     the bias add are left out, so no planner of the same computation built on torch's
     kernels can be faster (a faster hand-written kernel could be); ``mbrl-lib / floor``
     bounds the ratio to mbrl-lib any such planner can reach.
@@ -263,8 +263,10 @@ def planning_floor(case: PlanningCase, evaluations: int, reps: int = 30) -> dict
         a = torch.randn(rows, h, generator=gen).to(device=case.device, dtype=dtype)
         buffer = torch.randn(rows, h, generator=gen).to(device=case.device, dtype=dtype)
         with torch.inference_mode():
-            t_mm = statistics.median(time_call(lambda: torch.mm(a, w), reps, case.device))
-            t_act = statistics.median(time_call(lambda: activate(buffer), reps, case.device))
+            # The fastest of the repetitions, not the median: a floor is what the
+            # machine can do at best, so noise from other load cannot raise it.
+            t_mm = min(time_call(lambda: torch.mm(a, w), reps, case.device))
+            t_act = min(time_call(lambda: activate(buffer), reps, case.device))
         mm_flops_per_s = max(mm_flops_per_s, 2 * rows * h * h / t_mm)
         activation_s_per_element = min(activation_s_per_element, t_act / (rows * h))
     matmul_s = evaluations * flops_per_evaluation / mm_flops_per_s
