@@ -47,13 +47,18 @@ def colored_noise(
     n_freq = freqs.numel()
     real = torch.randn(population, action_dim, n_freq, generator=generator, device=device) * scale
     imag = torch.randn(population, action_dim, n_freq, generator=generator, device=device) * scale
-    real_only = [0] + ([n_freq - 1] if horizon % 2 == 0 else [])
-    real[..., real_only] *= math.sqrt(2.0)
-    imag[..., real_only] = 0.0
+    # The real-only coefficients: the zero frequency and, for even H, the last
+    # (Nyquist). Slices, not a list index: a list becomes a host tensor copied to
+    # the device at every call.
+    real_only = slice(0, 1), slice(n_freq - 1, n_freq) if horizon % 2 == 0 else slice(0, 0)
+    for part in real_only:
+        real[..., part] *= math.sqrt(2.0)
+        imag[..., part] = 0.0
     # irfft's y_t = (X_0 + 2 sum_k Re(X_k e^{2 pi i k t / H}) [+ X_{H/2} (-1)^t]) / H: each interior
     # frequency adds 4 scale_k^2 to H^2 Var(y_t), each real-only one 2 scale_k^2, the same at every t.
     weight = torch.full_like(scale, 4.0)
-    weight[real_only] = 2.0
+    for part in real_only:
+        weight[part] = 2.0
     std = torch.sqrt((weight * scale**2).sum()) / horizon
     signal = torch.fft.irfft(torch.complex(real, imag), n=horizon, dim=-1) / std
     return signal.transpose(1, 2).to(dtype)  # (P, H, A)
@@ -85,7 +90,9 @@ class ICEMOptimizer(CEMOptimizer):
         self.last_num_sequences = 0  # sequences evaluated by the last optimize (model cost / (particles * H))
 
     def population_at(self, iteration: int) -> int:
-        return max(int(self.population_size * self.population_decay ** (-iteration)), 2 * self.num_elites)
+        # Divided, as iCEM writes it: N / gamma**i (a multiplication by gamma**-i can
+        # round an exact integer down by one sequence).
+        return max(int(self.population_size / self.population_decay**iteration), 2 * self.num_elites)
 
     def reset(self) -> None:
         self.kept_elites = None

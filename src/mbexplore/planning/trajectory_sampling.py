@@ -2,8 +2,9 @@
 
 Each of the ``P`` candidate sequences is rolled out from the current
 observation by ``num_particles`` particles through the dynamics model; a
-particle's return is the sum over the horizon of its per-step value while it
-has not terminated, and a sequence's value is the mean over its particles.
+particle's return is the sum over the horizon of its per-step values up to and
+including the step at which it terminates (nothing after it), and a sequence's
+value is the mean over its particles.
 
 For PETS the per-step value is the task reward ``r(a, s')``. With an
 exploration objective it is ``(1 - eps) * reward_map(r) + eps * phi(var)``
