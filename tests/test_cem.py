@@ -132,4 +132,3 @@ def test_num_elites_and_initial_variance():
     assert _cem(population_size=10, elite_ratio=0.0).num_elites == 1
     var = _cem(lb=(-1.0, 0.0), ub=(1.0, 4.0)).initial_variance(3)
     torch.testing.assert_close(var, torch.tensor([[0.25, 1.0]] * 3))
-
