@@ -345,10 +345,9 @@ def test_repeats_must_divide_the_rows():
         model.step(torch.zeros(6, OBS), torch.zeros(6, ACT), _gen(0), repeats=4)
 
 
-def test_the_cached_inverse_dealing_follows_each_dealing():
-    """The inverse dealing kept between steps is never used for another dealing: after steps with
-    dealings A, B and an in-place change of B (a normal tensor), and with an int32 copy of one,
-    each step equals a fresh model's step with that dealing alone."""
+def test_each_step_puts_the_particles_back_in_order_under_its_own_dealing():
+    """Stepping with dealings A, B, A, B, B changed in place, an int32 copy of B, and an inference
+    tensor (as the planner deals) each equals a fresh model's step with that dealing alone."""
     model = _model(propagation="fixed_model")
     obs, act = _batch(12)
 
@@ -357,7 +356,7 @@ def test_the_cached_inverse_dealing_follows_each_dealing():
 
     a = model.draw_assignment(12, _gen(0))
     b = model.draw_assignment(12, _gen(1))
-    for dealing in (a, b, a, b):  # b last, so it is the cached one when it changes below
+    for dealing in (a, b, a, b):
         assert torch.equal(model.step(obs, act, _gen(5), assignment=dealing)[0], fresh_step(dealing))
     b.copy_(b.flip(0))  # the same tensor object, changed in place
     assert torch.equal(model.step(obs, act, _gen(5), assignment=b)[0], fresh_step(b))

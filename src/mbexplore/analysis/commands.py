@@ -19,8 +19,8 @@ import sys
 from pathlib import Path
 
 from mbexplore.analysis.runs import AnalysisError
-from mbexplore.runner.run_dir import atomic_write_text
 from mbexplore.config import DEVICES, ConfigError, device_argument
+from mbexplore.runner.run_dir import atomic_write_text
 
 
 def _fail(message: str) -> int:
@@ -220,20 +220,19 @@ def cmd_plot(args) -> int:
         # figure it may have written on the list for the next plot to clear.
         coming = [f"{figure.name}.{fmt}" for figure in figures for fmt in ("png", "pdf")]
         atomic_write_text(out / FIGURE_LIST, "".join(f"{name}\n" for name in sorted(earlier | set(coming))))
-        written = []
         for figure in figures:
-            written += [path.name for path in figure.save(out)]
+            figure.save(out)
             _say(args, f"wrote {out / figure.name}.png and .pdf")
             for warning in figure.warnings:
                 print(f"mbexplore: warning: {figure.name}: {warning}", file=sys.stderr)
         # Figures an earlier `mbexplore plot` wrote here that this one did not (a task
         # or a kind of data no longer under the root) would otherwise sit beside the
         # new set as if current. Only files named in the list are removed.
-        for name in sorted(earlier - set(written)):
+        for name in sorted(earlier - set(coming)):
             if (out / name).is_file():
                 (out / name).unlink()
                 _say(args, f"removed {out / name} (an earlier plot's; not in this one)")
-        atomic_write_text(out / FIGURE_LIST, "".join(f"{name}\n" for name in written))
+        atomic_write_text(out / FIGURE_LIST, "".join(f"{name}\n" for name in coming))
     except OSError as err:  # e.g. the disk filled up: each figure is written whole or not at all
         return _fail(f"cannot write the figures to {out}: {err}")
     return 0

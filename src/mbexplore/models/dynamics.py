@@ -87,7 +87,6 @@ class DynamicsModel(nn.Module):
         self.planning_dtype = torch.float32
         self._planning_copy: list[FoldedBiasEnsemble] = []
         self._planning_workspace = ForwardWorkspace()
-        self._last_inverse: tuple[torch.Tensor, int | None, torch.Tensor] | None = None  # see _inverse_dealing
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
         self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
         # Per-dim std of the training targets (set by the trainer). With
@@ -239,21 +238,12 @@ class DynamicsModel(nn.Module):
     def _inverse_dealing(self, assignment: torch.Tensor) -> torch.Tensor:
         """The inverse permutation of a dealing: ``slot[assignment[j]] = j``, (padded,).
 
-        ``fixed_model`` planning passes one dealing to all horizon steps of an
-        evaluation, so the last inverse is kept and reused while the same tensor
-        object comes again, unchanged: a normal tensor's version counter tells an
-        in-place change; the planner's dealings are inference tensors, which have
-        none and which it never changes.
+        ``index_copy_`` rather than ``slot[assignment] = ...`` (advanced-index
+        assignment is several times slower on a CPU); it takes int64 indices only.
         """
-        version = None if assignment.is_inference() else assignment._version
-        cached = self._last_inverse
-        if cached is not None and cached[0] is assignment and cached[1] == version:
-            return cached[2]
-        index = assignment.long()  # index_copy_ takes int64 indices only
+        index = assignment.long()
         slot = torch.empty_like(index)
-        slot.index_copy_(0, index, torch.arange(index.numel(), device=index.device))
-        self._last_inverse = (assignment, version, slot)
-        return slot
+        return slot.index_copy_(0, index, torch.arange(index.numel(), device=index.device))
 
     def step(
         self,
