@@ -167,8 +167,11 @@ def test_a_variant_without_its_own_environment_is_scored_with_its_torch_reward(t
     default = run_episodes(config, task, model, "default", 1, seed=3)[0]
     same = run_episodes(config, task, model, "same", 1, seed=3)[0]
     doubled = run_episodes(config, task, model, "double", 1, seed=3)[0]
-    assert same.episode_return == default.episode_return  # the torch reward on real transitions is the env's
-    assert doubled.episode_return == 2 * default.episode_return and doubled.length == default.length
+    # The torch reward on real transitions is the env's, except on the step the pole falls
+    # (the env pays 1 there, cartpole_reward 0: the thesis's code does the same).
+    fell = default.length < config.train.trial_length
+    assert same.episode_return == default.episode_return - fell and same.length == default.length
+    assert doubled.episode_return == 2 * same.episode_return and doubled.length == default.length
 
     # A task with an environment for the variant is paid by that environment.
     with_env = dataclasses.replace(

@@ -32,8 +32,9 @@ def test_env_passes_gymnasium_checker():
 
 
 def test_planning_reward_and_termination_match_env():
-    """On ~200 random real steps (with resets), cartpole_reward/termination on (action, next_obs)
-    equal the environment's reward and terminated exactly."""
+    """On ~200 random real steps (with resets), cartpole_termination on (action, next_obs) equals the
+    environment's terminated exactly; the environment pays 1 on every step (so an episode's return
+    is its length, as in the thesis's logs) and cartpole_reward 1 on every step but the terminating one."""
     env = make_cartpole_env(200)
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
@@ -57,7 +58,8 @@ def test_planning_reward_and_termination_match_env():
     assert r.shape == (200, 1) and d.shape == (200, 1) and d.dtype == torch.bool
     assert sum(terminateds) >= 3, "random actions should end several episodes"
     np.testing.assert_array_equal(d.squeeze(-1).numpy(), np.array(terminateds))
-    np.testing.assert_array_equal(r.squeeze(-1).numpy(), np.array(rewards, dtype=np.float32))
+    assert rewards == [1.0] * 200
+    np.testing.assert_array_equal(r.squeeze(-1).numpy(), 1.0 - np.array(terminateds, dtype=np.float32))
 
 
 def test_termination_thresholds():

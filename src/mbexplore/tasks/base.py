@@ -54,7 +54,9 @@ class Task:
     Attributes:
         name: the task's name on the command line.
         make_env: builds a fresh environment, with the time limit applied.
-        reward_fn: planning reward, equal to the environment's reward on real transitions.
+        reward_fn: planning reward, equal to the environment's reward on real transitions
+            (cart-pole's is 0 on the terminating step, where its environment pays 1, as
+            in the thesis's code).
         termination_fn: planning termination, equal to the environment's ``terminated``.
         obs_dim / action_dim: sizes of observations and actions.
         obs_to_model_input: preprocessing of observations into model input features.

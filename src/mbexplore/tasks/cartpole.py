@@ -1,10 +1,17 @@
 """Continuous cart-pole (SPEC; thesis 4.5.1).
 
 Classic cart-pole physics (Barto et al. 1983, as in gymnasium's CartPole) with
-a continuous force ``10 N * a``, ``a`` in [-1, 1]. Reward 1 for every step that
-does not terminate; termination when ``|x| > 2.4`` or ``|theta| > 12 deg``.
-Termination is decided on the float32 observation the agent sees, so the
-planner's ``termination_fn`` agrees with the environment exactly.
+a continuous force ``10 N * a``, ``a`` in [-1, 1]; termination when
+``|x| > 2.4`` or ``|theta| > 12 deg``. Termination is decided on the float32
+observation the agent sees, so the planner's ``termination_fn`` agrees with
+the environment exactly.
+
+The two rewards differ on one step, as in the thesis's code (mbrl-lib's
+``cartpole_continuous`` environment and ``reward_fns.cartpole``): the
+environment pays 1 for every step, the one on which the pole falls included,
+so an episode's return is its length (the thesis's logs: every cart-pole
+episode's return equals its step count); the planner's reward is 1 only for
+a step that does not terminate.
 """
 
 from __future__ import annotations
@@ -67,8 +74,8 @@ class ContinuousCartPoleEnv(gym.Env):
         self.state = np.array([x, x_dot, theta, theta_dot])
         obs = self.state.astype(np.float32)
         terminated = bool(abs(obs[0]) > X_THRESHOLD or abs(obs[2]) > THETA_THRESHOLD)
-        reward = 0.0 if terminated else 1.0
-        return obs, reward, terminated, False, {}
+        # 1 on the terminating step too (gymnasium's CartPole, the thesis's environment).
+        return obs, 1.0, terminated, False, {}
 
 
 def cartpole_termination(action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
@@ -79,7 +86,10 @@ def cartpole_termination(action: torch.Tensor, next_obs: torch.Tensor) -> torch.
 
 
 def cartpole_reward(action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-    """1 while not terminated; (N, O) -> (N, 1)."""
+    """The planner's reward: 1 while not terminated, 0 on the terminating step; (N, O) -> (N, 1).
+
+    (The environment pays 1 on that step too; see the module docstring.)
+    """
     return (~cartpole_termination(action, next_obs)).to(next_obs.dtype)
 
 
