@@ -210,7 +210,12 @@ def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, mo
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--until", "0"], "--until must be >= 1 (got 0)"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "1", "seed=5"],
          "'seed=5' cannot be an override in a sweep: its seeds are --seeds"),
-        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "task=reacher"], "'task=reacher' cannot be an override"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "task=reacher"],
+         "'task=reacher' cannot be an override in a sweep: its tasks are --tasks"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "agent=explore-random"],
+         "'agent=explore-random' cannot be an override in a sweep: its agents are --agents"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "preset=tiny"],
+         "'preset=tiny' cannot be an override in a sweep: its preset is --preset"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--steps", "9", "train.num_steps=20"],
          "train.num_steps is set twice, as 'train.num_steps=9' and 'train.num_steps=20'; --steps N is"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--workers", "2"],
@@ -223,6 +228,24 @@ def test_sweep_bad_input_starts_nothing(tmp_path, capsys, args, fragment):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0], err
     assert not out.exists()
+
+
+def test_a_sweep_into_a_folder_it_cannot_write_starts_nothing(tmp_path, capsys):
+    """--out under a file, or in a read-only folder: one line before any run starts (each run
+    failing on its own would print one failure per run)."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    grid = ["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "1", "--preset", "tiny"]
+    assert main([*grid, "--out", str(blocker / "sweep")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{blocker} is a file, not a folder" in err[0], err
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "read-only"
+        locked.mkdir(mode=0o555)
+        assert main([*grid, "--out", str(locked / "sweep")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"the folder {locked} is not writable" in err[0], err
+        assert list(locked.iterdir()) == []
 
 
 def test_more_workers_than_cores_is_warned_about(tmp_path, capsys, monkeypatch):

@@ -56,6 +56,16 @@ def test_misspelled_key_in_yaml_file(cli, tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+def test_a_binary_config_file_is_one_line_for_train_and_config(cli, tmp_path):
+    path = tmp_path / "model.pt"
+    path.write_bytes(b"\x80\x02\xff\xfe not yaml")
+    for command in ("train", "config"):
+        result = cli(command, "cartpole", "--config", str(path), cwd=tmp_path)
+        assert result.returncode == 2, result.stderr
+        assert result.stderr.strip().splitlines() == [f"mbexplore: error: cannot read {path}: not a UTF-8 text (YAML) file"]
+    assert not (tmp_path / "runs").exists()
+
+
 def test_tasks_lists_tasks_and_presets(cli):
     result = cli("tasks")
     assert result.returncode == 0

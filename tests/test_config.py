@@ -111,6 +111,18 @@ def test_yaml_file_with_misspelled_key(tmp_path):
         load_config("cartpole", config_file=path, known_tasks=KNOWN)
 
 
+def test_a_config_file_that_is_no_text_is_one_line(tmp_path):
+    """A checkpoint given as --config by mistake (or a run's config.yaml overwritten by one)."""
+    from mbexplore.config import load_run_config
+
+    path = tmp_path / "model.pt"
+    path.write_bytes(b"PK\x03\x04\x80\x02\xff\xfe binary")
+    for load in (lambda: load_config("cartpole", config_file=path, known_tasks=KNOWN), lambda: load_run_config(path)):
+        with pytest.raises(ConfigError) as info:
+            load()
+        assert str(info.value) == f"cannot read {path}: not a UTF-8 text (YAML) file"
+
+
 def test_yaml_file_applies_before_overrides(tmp_path):
     path = tmp_path / "mine.yaml"
     path.write_text("planner:\n  population_size: 100\n  horizon: 10\n")

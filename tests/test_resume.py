@@ -202,6 +202,53 @@ def test_a_run_killed_while_writing_its_first_config_can_be_started_again(tmp_pa
     assert sorted(p.name for p in directory.path.iterdir()) == [".lock", "config.yaml", "status.json"]
 
 
+def test_a_run_can_start_in_the_working_folder_which_is_kept_not_recreated(tmp_path, monkeypatch):
+    """``--out .``: an empty working folder (here with the .lock and a write temporary a killed start
+    left) becomes the run, the same folder, not a re-created one the process is no longer in; a run
+    there cannot be replaced with --overwrite from inside it."""
+    from mbexplore.runner.api import RunDirectoryError, start_run
+    from mbexplore.runner.run_dir import RunDirectory
+
+    work = tmp_path / "work"
+    work.mkdir()
+    RunDirectory(work).lock().release()
+    (work / ".status.json.0123456789ab.tmp").write_text("{")
+    inode = work.stat().st_ino
+    monkeypatch.chdir(work)
+    run = start_run(_tiny_config(), ".")
+    run.close()
+    assert work.stat().st_ino == inode and Path.cwd() == work
+    assert sorted(p.name for p in work.iterdir()) == [".lock", "config.yaml", "status.json"]
+    with pytest.raises(RunDirectoryError, match="cannot --overwrite .: the command runs inside it"):
+        start_run(_tiny_config(seed=1), ".", overwrite=True)
+    monkeypatch.chdir(tmp_path)
+    start_run(_tiny_config(seed=1), "work", overwrite=True).close()  # from outside it, it can
+    assert "seed: 1" in (work / "config.yaml").read_text()
+
+
+def test_a_run_folder_another_process_claims_while_this_one_builds_is_left_to_it(tmp_path, monkeypatch):
+    """Two starts in one new folder at once: the one that takes the folder's lock first has it; the
+    other gets the in-use error and neither deletes nor writes anything of the first's."""
+    from mbexplore.runner import api
+    from mbexplore.runner.run_dir import RunDirectory, RunDirectoryInUse
+
+    run_dir = tmp_path / "run"
+    real = api.TrainingRun
+    claimed = []
+
+    def building_while_another_process_claims_the_folder(config, directory, task=None):
+        other = RunDirectory(run_dir)
+        other.path.mkdir(parents=True)
+        claimed.append(other.lock())  # the other start holds the lock, its config not yet written
+        return real(config, directory, task)
+
+    monkeypatch.setattr(api, "TrainingRun", building_while_another_process_claims_the_folder)
+    with pytest.raises(RunDirectoryInUse, match="is being trained by another process"):
+        api.start_run(_tiny_config(), run_dir)
+    assert claimed[0].held and [p.name for p in run_dir.iterdir()] == [".lock"]
+    claimed[0].release()
+
+
 def test_an_overwrite_whose_delete_is_interrupted_leaves_no_half_deleted_run(tmp_path, monkeypatch):
     import shutil
 

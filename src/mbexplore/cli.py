@@ -126,6 +126,7 @@ def cmd_train(args) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    path: Path | None = None
     try:
         if args.resume is not False:
             if overrides:
@@ -169,7 +170,8 @@ def cmd_train(args) -> int:
         return _fail(str(err))
     except OSError as err:  # e.g. --out in a folder this user cannot write, or a name too long
         where = f" ({err.filename})" if err.filename and str(err.filename) != str(path) else ""
-        return _fail(f"cannot create the run directory {path}: {err.strerror or err}{where}")
+        doing = "resume the run in" if args.resume is not False else "create the run directory"
+        return _fail(f"cannot {doing} {path}: {err.strerror or err}{where}")
     try:
         summary = run.run(progress=not args.quiet, until=args.until)
     except KeyboardInterrupt:

@@ -135,7 +135,7 @@ class PlannerConfig(_Section):
     num_iterations: int = Field(5, ge=1)
     elite_ratio: float = Field(0.1, gt=0, le=1)
     alpha: float = Field(0.1, ge=0, lt=1)
-    clipped_normal: bool = False
+    clipped_normal: bool = Field(False, description="CEM only: clip samples instead of truncating (iCEM always clips)")
     return_mean_elites: bool = True
     num_particles: int = Field(20, ge=1)
     noise_beta: float = Field(2.0, ge=0, description="iCEM: colored-noise exponent (0 = white)")
@@ -223,6 +223,17 @@ def task_presets(task: str) -> list[str]:
         return []
     names = sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
     return sorted(names, key=lambda n: (n != "thesis", n))
+
+
+def _read_config_file(path: Path) -> str:
+    """A configuration file's text; one :class:`ConfigError` line when it cannot be read
+    (no permission, a folder, not UTF-8 text such as a checkpoint given by mistake)."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"cannot read {path}: not a UTF-8 text (YAML) file") from None
+    except OSError as err:
+        raise ConfigError(f"cannot read {path}: {err.strerror or err}") from None
 
 
 def _load_yaml(text: str, where: str) -> dict[str, Any]:
@@ -347,7 +358,7 @@ def load_config(
         path = Path(config_file)
         if not path.is_file():
             raise ConfigError(f"config file '{path}' does not exist")
-        user = _load_yaml(path.read_text(), str(path))
+        user = _load_yaml(_read_config_file(path), str(path))
         if isinstance(user.get("task"), str):
             user["task"] = canonical_task_name(user["task"])
         for key in ("task", "agent", "preset"):
@@ -375,4 +386,4 @@ def load_config(
 def load_run_config(path: str | Path) -> ExperimentConfig:
     """Read back a run directory's resolved ``config.yaml``."""
     path = Path(path)
-    return validate(_load_yaml(path.read_text(), str(path)))
+    return validate(_load_yaml(_read_config_file(path), str(path)))

@@ -144,6 +144,7 @@ def cmd_sweep(args) -> int:
         if stray:
             raise AnalysisError(f"unexpected argument '{stray[0]}' (overrides are key=value, e.g. planner.horizon=20)")
         seeds = sweep.parse_seeds(seed_items)
+        _check_writable_location(Path(args.out), "--out")  # one line now, not one failure per run later
         if args.backend == "local":
             for flag, value in (("--address", args.address), ("--gpus-per-run", args.gpus_per_run),
                                 ("--cpus-per-run", args.cpus_per_run)):

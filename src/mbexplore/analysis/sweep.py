@@ -190,9 +190,12 @@ def plan_sweep(
     for agent in agents:
         if agent not in AGENTS:
             raise AnalysisError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
+    grid_flags = {"seed": "its seeds are --seeds, one run each", "task": "its tasks are --tasks",
+                  "agent": "its agents are --agents", "preset": "its preset is --preset"}
     for item in overrides:
-        if item.partition("=")[0].strip() == "seed":
-            raise AnalysisError(f"'{item}' cannot be an override in a sweep: its seeds are --seeds, one run each")
+        key = item.partition("=")[0].strip()
+        if key in grid_flags:
+            raise AnalysisError(f"'{item}' cannot be an override in a sweep: {grid_flags[key]}")
     root = Path(out).resolve()
     _require_folder(root, "--out")
     extra = ([f"train.num_steps={steps}"] if steps is not None else []) + list(overrides)

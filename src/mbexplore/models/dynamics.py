@@ -318,7 +318,6 @@ class DynamicsModel(nn.Module):
         prediction = mean + torch.exp(0.5 * logvar) * noise
         return self.to_next_obs(obs, prediction), disagreement
 
-
     def disagreement_of(self, member_means: torch.Tensor) -> torch.Tensor:
         """Eq. 3.1: unbiased variance across members of the predicted means, averaged over dims.
 

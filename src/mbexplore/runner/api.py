@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mbexplore.config import ExperimentConfig, load_run_config
 from mbexplore.runner.loop import RunSummary, TrainingRun, write_config
-from mbexplore.runner.run_dir import RunDirectory
+from mbexplore.runner.run_dir import RunDirectory, RunLock
 from mbexplore.tasks import TASKS, Task
 
 
@@ -44,28 +44,63 @@ def start_run(
         raise RunDirectoryError(
             f"{directory.path} already holds {what}; use {hint}--overwrite to replace it, or another --out"
         )
+    if is_run:
+        _refuse_replacing_the_working_folder(directory)
     run = TrainingRun(config, directory, task)  # builds everything before anything is written
-    # A run that another process is training is never replaced: its lock is
-    # taken before the old directory goes, and the new directory's right after.
-    replaced = directory.lock() if directory.path.is_dir() else None
+    run.lock = _claim_run_directory(directory, overwrite)
+    write_config(directory, config)
+    directory.write_status("running", env_step=0, episodes=0)
+    return run
+
+
+def _refuse_replacing_the_working_folder(directory: RunDirectory) -> None:
+    """A run that holds the process's working folder (``--out .``) cannot be replaced: the
+    process would go on working in the deleted folder."""
+    if Path.cwd().resolve().is_relative_to(directory.path.resolve()):
+        raise RunDirectoryError(
+            f"cannot --overwrite {directory.path}: the command runs inside it; run it from another folder"
+        )
+
+
+def _claim_run_directory(directory: RunDirectory, overwrite: bool) -> RunLock:
+    """Make (or keep) the folder, take its lock, and with ``overwrite`` replace the run in it.
+
+    The lock comes first and every check is made again under it: two processes
+    starting a run in the same new folder at once cannot both pass, and a run
+    that another process made while this one was building is never deleted
+    (only ``--overwrite`` replaces a run). An empty folder, or one with only a
+    ``.lock`` and write temporaries (a start killed early), is kept and tidied,
+    not re-created, so ``--out .`` works. Returns the held lock.
+    """
+    directory.path.mkdir(parents=True, exist_ok=True)
+    lock = directory.lock()  # RunDirectoryInUse while another process trains or starts a run here
     try:
-        # Looked at again under the lock: another process may have made a run here
-        # (and finished it) while this one was building, which only --overwrite replaces.
-        if not overwrite and (directory.config_path.is_file() or directory.status()["status"] in ("running", "finished")):
+        is_run = directory.config_path.is_file() or directory.status()["status"] in ("running", "finished")
+        if is_run and not overwrite:
             raise RunDirectoryError(
                 f"{directory.path} was made a run by another process meanwhile; use --overwrite to replace it, "
                 "or another --out"
             )
-        if directory.path.exists():
-            directory.remove()
-        directory.path.mkdir(parents=True)
-        run.lock = directory.lock()
-    finally:
-        if replaced is not None:
-            replaced.release()
-    write_config(directory, config)
-    directory.write_status("running", env_step=0, episodes=0)
-    return run
+        if not is_run and directory.holds_other_files():
+            raise RunDirectoryError(f"{directory.path} holds files that are not a run; choose another --out")
+        if not is_run:
+            directory.remove_write_temporaries()
+            return lock
+        _refuse_replacing_the_working_folder(directory)
+        # The old run goes in one step (renamed aside, its lock with it), then the new folder
+        # is made and locked; a process that made a run there in between wins.
+        directory.remove()
+        directory.path.mkdir(parents=True, exist_ok=True)
+        replaced, lock = lock, directory.lock()
+        replaced.release()
+        if directory.config_path.is_file():
+            raise RunDirectoryError(
+                f"{directory.path} was made a run by another process meanwhile; choose another --out"
+            )
+    except BaseException:
+        lock.release()
+        raise
+    return lock
 
 
 def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int | None = None) -> TrainingRun:

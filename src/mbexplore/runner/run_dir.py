@@ -389,6 +389,14 @@ class RunDirectory:
     def is_finished(self) -> bool:
         return self.status().get("status") == "finished"
 
+    def remove_write_temporaries(self) -> list[Path]:
+        """Delete every ``.<file>.<hex>.tmp`` in the folder itself (a start killed while writing its
+        first files), for a new run's holder of the lock. Returns the paths removed."""
+        removed = [p for p in self.path.iterdir() if p.is_file() and write_temporary_target(p) is not None]
+        for p in removed:
+            p.unlink(missing_ok=True)
+        return removed
+
     def holds_other_files(self) -> bool:
         """Whether the folder holds anything besides a ``.lock`` and the temporaries of
         atomic writes: that is what a process killed right after creating the folder
@@ -434,6 +442,7 @@ class RunDirectory:
         """Delete the run directory: first renamed aside (one atomic step), then deleted,
         so an interrupted or failed delete (Ctrl-C, a file held open on NFS) leaves a
         hidden ``.<name>.removed-*`` sibling behind, never a half-deleted run."""
-        aside = self.path.with_name(f".{self.path.name}.removed-{secrets.token_hex(4)}")
-        os.replace(self.path, aside)
+        path = Path(os.path.abspath(self.path))  # "runs/x/.." has no name of its own to rename by
+        aside = path.with_name(f".{path.name}.removed-{secrets.token_hex(4)}")
+        os.replace(path, aside)
         shutil.rmtree(aside, ignore_errors=True)
