@@ -12,7 +12,8 @@ KNOWN = list(TASKS)
 
 def test_thesis_cartpole_preset_carries_the_spec_table():
     cfg = load_config("cartpole", "pets", known_tasks=KNOWN)
-    assert (cfg.train.trial_length, cfg.train.num_steps, cfg.train.freq_train_model) == (200, 3000, 50)
+    # The thesis's num_steps = 3,000 counted from the end of its random trial; ours counts the trial too.
+    assert (cfg.train.trial_length, cfg.train.num_steps, cfg.train.freq_train_model) == (200, 3200, 50)
     assert (cfg.model_training.num_epochs, cfg.model_training.patience, cfg.model_training.batch_size) == (25, 25, 256)
     assert cfg.model_training.lr == pytest.approx(7.5e-4) and cfg.model_training.weight_decay == pytest.approx(3e-5)
     assert cfg.model_training.validation_ratio == 0
@@ -38,7 +39,8 @@ def test_thesis_mujoco_presets_carry_the_spec_table_for_every_agent(task, agent)
     """Matched configs: every agent of a task runs the thesis's exploration settings (SPEC)."""
     cfg = load_config(task, agent, known_tasks=KNOWN)
     t, m, p = cfg.train, cfg.model_training, cfg.planner
-    got = (t.trial_length, t.num_steps, t.freq_train_model, m.num_epochs, m.patience, m.batch_size, m.lr,
+    # SPEC's total steps are the thesis's num_steps, counted after the random trial (one trial here).
+    got = (t.trial_length, t.num_steps - t.trial_length, t.freq_train_model, m.num_epochs, m.patience, m.batch_size, m.lr,
            m.weight_decay, m.validation_ratio, p.horizon, p.population_size, p.elite_ratio, p.num_iterations,
            p.alpha, t.freq_model_checkpoint)
     assert got == pytest.approx(SPEC_TABLE[task])

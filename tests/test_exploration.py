@@ -133,8 +133,9 @@ def test_the_d_unc_interval_follows_the_eps_in_force_at_the_collection(tmp_path)
 
 def test_the_d_unc_intervals_cap_counts_the_steps_after_the_random_trial(tmp_path):
     # The thesis's code counts num_steps after its random trial: its 3,000-step cart-pole run
-    # (our --steps 3200) caps the interval at 300, not 320; resuming keeps that count.
-    config = load_config("cartpole", "explore-random", overrides=["train.num_steps=3200", "device=cpu"])
+    # (our thesis preset's 3,200 steps) caps the interval at 300, not 320; resuming keeps that count.
+    config = load_config("cartpole", "explore-random", overrides=["device=cpu"])
+    assert config.train.num_steps == 3200
     directory = RunDirectory(tmp_path / "run")
     directory.path.mkdir()
     run = TrainingRun(config, directory)

@@ -3,7 +3,8 @@
 # 80 + 64 + 51 sequences (+ kept elites and the mean) per step instead of
 # 5 x 350 = 1750: with the kept elites and the mean, 8.5x fewer model evaluations.
 train:
-  num_steps: 3000
+  # The thesis's 3,000 steps after the random trial (ours counts the trial too).
+  num_steps: 3200
   trial_length: 200
   freq_train_model: 50
   freq_model_checkpoint: 200

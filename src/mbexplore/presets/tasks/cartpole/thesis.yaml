@@ -1,7 +1,8 @@
 # Continuous cart-pole with the thesis's hyperparameters
 # (SPEC table; reference/thesis_runs/cartpole/*/seed_0/config.yaml).
 train:
-  num_steps: 3000
+  # The thesis's num_steps (3,000) counted the steps after its random trial; ours counts all.
+  num_steps: 3200
   trial_length: 200
   freq_train_model: 50
   freq_model_checkpoint: 200

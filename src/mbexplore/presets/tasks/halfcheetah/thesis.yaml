@@ -2,7 +2,8 @@
 # (SPEC table; reference/thesis_runs/cheetah/*/seed_0/config.yaml). The same
 # settings for every agent, so PETS and exploration compare at matched configs.
 train:
-  num_steps: 200000
+  # The thesis's num_steps (200,000) counted the steps after its random trial; ours counts all.
+  num_steps: 201000
   trial_length: 1000
   freq_train_model: 1000
   freq_model_checkpoint: 10000

@@ -3,7 +3,8 @@
 # The thesis's PETS baseline ran population 400, horizon 15 and patience 25;
 # here every agent runs the exploration runs' settings (SPEC: matched configs).
 train:
-  num_steps: 15000
+  # The thesis's num_steps (15,000) counted the steps after its random trial; ours counts all.
+  num_steps: 15150
   trial_length: 150
   freq_train_model: 150
   freq_model_checkpoint: 600

@@ -4,7 +4,8 @@
 # 1,000 steps; here every agent runs the exploration runs' settings (SPEC:
 # "ours must be" at matched configs).
 train:
-  num_steps: 200000
+  # The thesis's num_steps (200,000) counted the steps after its random trial; ours counts all.
+  num_steps: 201000
   trial_length: 1000
   freq_train_model: 1000
   freq_model_checkpoint: 10000
