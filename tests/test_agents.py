@@ -46,6 +46,23 @@ def test_plan_actions_shifts_warm_start():
     torch.testing.assert_close(agent.plan, expected, rtol=0, atol=0)
 
 
+def test_icem_executing_its_best_sequence_warm_starts_from_its_mean():
+    """iCEM's "best action" option (return_mean_elites=False) executes the best sequence seen, and
+    the next step starts from the shifted mean (Pinneri et al.'s Algorithm 1), not from that
+    sequence; plain CEM warm-starts from what it returned, as mbrl-lib does."""
+    from mbexplore.planning.icem import ICEMOptimizer
+
+    agent = _agent()
+    agent.optimizer = ICEMOptimizer(num_iterations=3, population_size=40, elite_ratio=0.2, alpha=0.1,
+                                    lower_bound=LB, upper_bound=UB, return_mean_elites=False)
+    plan = agent.plan_actions(np.zeros(OBS, dtype=np.float32))
+    mean = agent.optimizer.last_mean
+    assert not torch.equal(plan, mean)  # the best sequence is a sample, not the mean
+    torch.testing.assert_close(agent.plan, torch.cat([mean[1:], torch.ones(1, ACT)]), rtol=0, atol=0)
+    cem = _agent().optimizer
+    assert cem.warm_start_source(plan) is plan
+
+
 def test_act_returns_first_action_and_warm_starts_next_plan():
     """act() executes the first planned action, stores the shifted plan, and the next optimization
     starts from that shifted plan."""

@@ -34,10 +34,11 @@ class RandomAgent:
 class MPCAgent:
     """Model-predictive control: replan every step, execute the first action (thesis 2.4.2).
 
-    The agent owns the warm start: after each plan the action sequence is
-    shifted by one step and the freed last step is filled with the middle of
-    the action range (Alg. 2.2 line 3). ``reset`` forgets the plan at the
-    start of an episode.
+    The agent owns the warm start (Alg. 2.2 line 3, mu_t <- mu_{t-1}): after each
+    plan the optimizer's warm-start sequence (the returned plan; iCEM's mean) is
+    shifted by one step and the freed last step is filled with the middle of the
+    action range, as mbrl-lib's trajectory optimizer does. ``reset`` forgets the
+    plan at the start of an episode.
     """
 
     def __init__(
@@ -65,7 +66,8 @@ class MPCAgent:
         plan = self.optimizer.optimize(
             lambda population: self.sampler.evaluate(obs_t, population), self.plan, self.sampler.generator
         )
-        self.plan = torch.cat([plan[1:], self.midpoint.unsqueeze(0)])
+        warm = self.optimizer.warm_start_source(plan)
+        self.plan = torch.cat([warm[1:], self.midpoint.unsqueeze(0)])
         return plan
 
     def act(self, obs: np.ndarray) -> np.ndarray:

@@ -79,6 +79,11 @@ class CEMOptimizer:
             mu, var, _, best, best_value = self._refit(population, objective(population), mu, var, best, best_value)
         return mu if self.return_mean_elites else best
 
+    def warm_start_source(self, returned: torch.Tensor) -> torch.Tensor:
+        """The sequence (H, A) the next step's mean starts from, shifted by the agent: the one
+        :meth:`optimize` returned, as mbrl-lib's trajectory optimizer (the thesis's) does."""
+        return returned
+
     def _refit(self, population, values, mu, var, best, best_value):
         """One CEM update from scored candidates (P, H, A), values (P,).
 

@@ -11,7 +11,9 @@ paper's changes that cut the number of sampled sequences:
   iteration's candidates, and the final elites, shifted by one step, join the
   first iteration of the next environment step (reset at episode starts);
 * the distribution's mean itself is evaluated in the last iteration;
-* ``return_mean_elites=False`` executes the best sequence seen ("best action").
+* ``return_mean_elites=False`` executes the best sequence seen ("best action");
+  the next step still starts from the shifted mean (the paper's Algorithm 1),
+  not from that sequence (:meth:`ICEMOptimizer.warm_start_source`).
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ class ICEMOptimizer(CEMOptimizer):
         self.num_kept = int(math.floor(keep_elite_fraction * self.num_elites))
         self.kept_elites: torch.Tensor | None = None  # (K', H, A) carried to the next step
         self.last_num_sequences = 0  # sequences evaluated by the last optimize (model cost / (particles * H))
+        self.last_mean: torch.Tensor | None = None  # (H, A) the distribution's mean at the end of the last optimize
 
     def population_at(self, iteration: int) -> int:
         # Divided, as iCEM writes it: N / gamma**i (a multiplication by gamma**-i can
@@ -122,7 +125,13 @@ class ICEMOptimizer(CEMOptimizer):
             carried = elites[: self.num_kept] if self.num_kept > 0 else None
         self.kept_elites = elites[: self.num_kept].clone() if self.num_kept > 0 else None
         self.last_num_sequences = evaluated
+        self.last_mean = mu
         return mu if self.return_mean_elites else best
+
+    def warm_start_source(self, returned: torch.Tensor) -> torch.Tensor:
+        """The last optimize's final mean, also when the best sequence was returned: one lucky
+        draw of the particles' noise then does not become the centre of the next step's search."""
+        return returned if self.last_mean is None else self.last_mean
 
     def state_dict(self) -> dict:
         return {"kept_elites": None if self.kept_elites is None else self.kept_elites.cpu()}

@@ -26,3 +26,6 @@ planner:
   noise_beta: 2.0
   population_decay: 1.25
   keep_elite_fraction: 0.3
+  # The thesis's choice, executing the elites' mean; the paper's "best action" option is
+  # return_mean_elites: false (not the setting the evidence in benchmarks/RESULTS.md ran).
+  return_mean_elites: true
