@@ -186,3 +186,23 @@ def test_resuming_a_run_of_a_users_own_task_from_the_command_line_names_the_pyth
     assert "mbexplore.resume_run(path, task=your_task)" in lines[0]
     assert sorted(p.name for p in run.iterdir() if p.name != ".lock") == before
 
+
+
+def test_ctrl_c_while_a_run_is_being_set_up_says_how_to_go_on(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while the run is built or its checkpoint loaded (seconds for a large buffer) ends with
+    one line and status 130, not a traceback; a run already made is resumed, one never made restarted."""
+    from mbexplore.cli import main
+    from mbexplore.runner import api
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(api, "start_run", interrupted)
+    out = tmp_path / "run"
+    assert main(["train", "cartpole", *TINY, "--out", str(out)]) == 130
+    assert capsys.readouterr().err.strip() == "interrupted before training began; start it again with: the same command"
+    out.mkdir()
+    (out / "config.yaml").write_text("task: cartpole\n")
+    monkeypatch.setattr(api, "resume_run", interrupted)
+    assert main(["train", "--resume", str(out), "--quiet"]) == 130
+    assert capsys.readouterr().err.strip() == f"interrupted before training began; start it again with: mbexplore train --resume {out}"

@@ -249,6 +249,34 @@ def test_a_run_folder_another_process_claims_while_this_one_builds_is_left_to_it
     claimed[0].release()
 
 
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without a CUDA device")
+def test_a_run_of_another_device_is_refused_on_resume_with_one_line_and_left_as_it_was(tmp_path):
+    """Checkpointed random streams are the device's own: a CUDA run (or an ``auto`` run that got a
+    GPU) cannot continue on a CPU machine; the refusal names why and touches nothing."""
+    import torch
+
+    from mbexplore.runner.api import RunDirectoryError, resume_run, start_run
+    from mbexplore.runner.run_dir import RunDirectory
+
+    run_dir = tmp_path / "run"
+    start_run(_tiny_config(), run_dir).run(progress=False, until=200)
+    directory = RunDirectory(run_dir)
+    state = torch.load(directory.state_path, weights_only=False)
+    assert state["device_type"] == "cpu"
+    state["device_type"] = "cuda"  # what an `auto` run on a GPU machine saves
+    torch.save(state, directory.state_path)
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.name != ".lock"}
+    with pytest.raises(RuntimeError, match="was saved on a cuda device and its random streams are that device's"):
+        resume_run(run_dir)
+    after = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.name != ".lock"}
+    assert after == before and directory.trainer() is None
+
+    config_text = directory.config_path.read_text()
+    directory.config_path.write_text(config_text.replace("device: cpu", "device: cuda"))
+    with pytest.raises(RunDirectoryError, match="trains on 'cuda' .* resume it on a machine where torch sees a CUDA"):
+        resume_run(run_dir)
+
+
 def test_an_overwrite_whose_delete_is_interrupted_leaves_no_half_deleted_run(tmp_path, monkeypatch):
     import shutil
 

@@ -168,6 +168,11 @@ def cmd_train(args) -> int:
             run = start_run(config, path, overwrite=args.overwrite)
     except (ConfigError, RunDirectoryError, RuntimeError) as err:
         return _fail(str(err))
+    except KeyboardInterrupt:  # while building or loading: nothing trained yet, the folder as it was or resumable
+        resumable = path is not None and RunDirectory(path).config_path.is_file()
+        again = f"mbexplore train --resume {path}" if resumable else "the same command"
+        print(f"\ninterrupted before training began; start it again with: {again}", file=sys.stderr)
+        return 130
     except OSError as err:  # e.g. --out in a folder this user cannot write, or a name too long
         where = f" ({err.filename})" if err.filename and str(err.filename) != str(path) else ""
         doing = "resume the run in" if args.resume is not False else "create the run directory"

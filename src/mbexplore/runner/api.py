@@ -5,6 +5,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import torch
+
 from mbexplore.config import ExperimentConfig, load_run_config
 from mbexplore.runner.loop import RunSummary, TrainingRun, write_config
 from mbexplore.runner.run_dir import RunDirectory, RunLock
@@ -123,6 +125,13 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
                 f"{directory.path} trained the task '{config.task}', which is not one of mbexplore's "
                 f"({', '.join(TASKS)}); resume a run of your own Task from Python: "
                 "mbexplore.resume_run(path, task=your_task)"
+            )
+        if config.device.startswith("cuda") and not torch.cuda.is_available():
+            # --device is refused with --resume: the checkpointed random streams are the device's own
+            # (a CUDA generator's state does not load into a CPU one), so a run continues where it began.
+            raise RunDirectoryError(
+                f"{directory.path} trains on '{config.device}' (its config.yaml) and its checkpointed random "
+                "streams are that device's; resume it on a machine where torch sees a CUDA device (here: none)"
             )
         if num_steps is not None and num_steps != config.train.num_steps:
             if num_steps < config.train.num_steps:

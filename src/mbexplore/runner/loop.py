@@ -428,6 +428,7 @@ class TrainingRun:
         """What ``model_<step>.pt`` holds: enough to plan with the model later."""
         return {
             "version": CHECKPOINT_VERSION,
+            "device_type": self.device.type,  # the random streams below are this device's
             "env_step": self.env_step,
             "task": self.config.task,
             "agent": self.config.agent,
@@ -440,6 +441,7 @@ class TrainingRun:
             atomic_torch_save(self.run_dir.model_checkpoint_path(self.env_step), self.model_state())
         state = {
             "version": CHECKPOINT_VERSION,
+            "device_type": self.device.type,  # the random streams below are this device's
             "env_step": self.env_step,
             "episode": self.episode,
             "model_trainings": self.model_trainings,
@@ -524,6 +526,14 @@ class TrainingRun:
         state = torch.load(path, map_location=self.device, weights_only=False)
         if state.get("version") != CHECKPOINT_VERSION:
             raise RuntimeError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
+        saved_on = state.get("device_type", self.device.type)  # absent in checkpoints before it was saved
+        if saved_on != self.device.type:
+            # A CUDA generator's state does not load into a CPU one (nor back), and the run would
+            # not go on as it would have: a run continues on the kind of device it began on.
+            raise RuntimeError(
+                f"{path} was saved on a {saved_on} device and its random streams are that device's; "
+                f"resume it where config.yaml's device '{self.config.device}' gives {saved_on} (here: {self.device.type})"
+            )
         self.model.load_state_dict(state["model"])
         self.model_trainer.optimizer.load_state_dict(state["optimizer"])
         self.buffer.load_state_dict(state["buffer"])
