@@ -288,9 +288,13 @@ def test_extending_a_resumed_exploration_run_extends_its_d_unc_interval_cap(expl
     random_steps = resumed.config.train.random_steps  # the cap counts the steps after the random trial
     assert resumed.sampling.num_steps == 260 - random_steps
     resumed.close()
+    saved = torch.load(copy / "checkpoints" / "state.pt", weights_only=False)["exploration"]["sampling"]
     run = resume_run(copy, num_steps=5000)
     assert run.env_step == 260 and run.sampling.num_steps == 5000 - random_steps
-    assert run.sampling.last_collection_step is not None
+    assert run.sampling.last_collection_step == saved["last_collection_step"] is not None
+    run.sampling.collected(run.env_step, epsilon=0.01)  # trial / 0.01 is far beyond the cap
+    assert run.sampling.frequency == (5000 - random_steps) // 10
+    run.close()
 
 
 @pytest.mark.slow

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import io
 import json
 import os
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from conftest import run_cli
@@ -230,22 +232,26 @@ def test_sweep_bad_input_starts_nothing(tmp_path, capsys, args, fragment):
     assert not out.exists()
 
 
-def test_a_sweep_into_a_folder_it_cannot_write_starts_nothing(tmp_path, capsys):
+def test_a_sweep_into_a_folder_it_cannot_write_starts_nothing(tmp_path, capsys, monkeypatch):
     """--out under a file, or in a read-only folder: one line before any run starts (each run
     failing on its own would print one failure per run)."""
+    from mbexplore.analysis import commands
+
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     grid = ["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "1", "--preset", "tiny"]
     assert main([*grid, "--out", str(blocker / "sweep")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{blocker} is a file, not a folder" in err[0], err
-    if os.geteuid() != 0:  # root writes anywhere
-        locked = tmp_path / "read-only"
-        locked.mkdir(mode=0o555)
-        assert main([*grid, "--out", str(locked / "sweep")]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and f"the folder {locked} is not writable" in err[0], err
-        assert list(locked.iterdir()) == []
+    locked = tmp_path / "read-only"
+    locked.mkdir()
+    real = commands.os.access  # as for a folder this user may not write (root may write anything)
+    monkeypatch.setattr(commands.os, "access", lambda path, mode: False if (
+        Path(path) == locked and mode & os.W_OK) else real(path, mode))
+    assert main([*grid, "--out", str(locked / "sweep")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"the folder {locked} is not writable" in err[0], err
+    assert list(locked.iterdir()) == []
 
 
 def test_more_workers_than_cores_is_warned_about(tmp_path, capsys, monkeypatch):
@@ -282,7 +288,7 @@ def test_a_run_process_that_dies_fails_its_own_run_only(tmp_path):
     assert states[0] == states[3] == ("finished", None)
     assert states[1][0] == "failed" and "ended without a result (killed by signal SIGKILL: e.g. out of memory)" in states[1][1]
     assert states[2][0] == "failed" and "ended without a result (exit code 3); run the sweep again" in states[2][1]
-    assert run_job_in_process.__name__ == "run_job_in_process"  # the default body
+    assert inspect.signature(run_local).parameters["target"].default is run_job_in_process  # the default body
 
 
 def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):

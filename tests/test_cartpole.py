@@ -27,8 +27,7 @@ def test_env_passes_gymnasium_checker():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the checker warns about e.g. missing render modes
         check_env(ContinuousCartPoleEnv(), skip_render_check=True)
-        env = make_cartpole_env(50)
-        check_env(env.unwrapped, skip_render_check=True)
+        check_env(make_cartpole_env(50), skip_render_check=True)
 
 
 def test_planning_reward_and_termination_match_env():

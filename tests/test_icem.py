@@ -99,4 +99,4 @@ def test_nan_candidates_never_win():
 
     opt = _optimizer(num_iterations=5, return_mean_elites=False)
     best = opt.optimize(objective, torch.zeros(4, 2), _gen(4))
-    assert best[0, 0] <= 0
+    assert -0.1 < best[0, 0] <= 0  # the best allowed value, not merely an allowed one

@@ -41,13 +41,24 @@ def test_training_a_mujoco_task_says_what_to_install(tmp_path):
         assert not out.exists() and not (tmp_path / "runs").exists()
 
 
+CARTPOLE_STEP = (
+    "from mbexplore.tasks import get_task; import numpy as np; "
+    "env = get_task('cartpole', 200).make_env(); env.reset(seed=0); "
+    "print(env.step(np.zeros(1, dtype=np.float32))[1]); "
+)
+
+
 def test_cartpole_needs_no_mujoco(tmp_path):
-    code = (
-        "from mbexplore.tasks import get_task; import numpy as np; "
-        "env = get_task('cartpole', 200).make_env(); env.reset(seed=0); "
-        "print(env.step(np.zeros(1, dtype=np.float32))[1]); "
-        "assert 'mujoco' not in [m for m in sys.modules if sys.modules[m] is not None]"
-    )
-    result = _run(code, cwd=tmp_path)
+    result = _run(CARTPOLE_STEP, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "1.0"
+
+
+def test_cartpole_does_not_import_mujoco_where_it_is_installed(tmp_path):
+    """The MuJoCo tasks load their simulator on first use: the CLI and a cart-pole step leave it
+    unimported (it costs import time and, on a machine without GL, warnings)."""
+    code = CARTPOLE_STEP + "import mbexplore.cli; print('mujoco' in sys.modules, 'gymnasium.envs.mujoco' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", "import sys; " + code], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=300, env=dict(os.environ, PYTHONHASHSEED="0"))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["1.0", "False", "False"]

@@ -179,6 +179,9 @@ def test_an_improving_epoch_moves_every_members_best_as_mbrl_lib_does(monkeypatc
 
     saved = []  # the trainer's own deepcopy calls: one per kept best state
     monkeypatch.setattr(trainer_module, "copy", types.SimpleNamespace(
-        deepcopy=lambda obj: saved.append(1) or copy.deepcopy(obj)))
+        deepcopy=lambda obj: saved.append(copy.deepcopy(obj)) or saved[-1]))
     trainer.fit(obs, action, next_obs, np.random.default_rng(0))
     assert len(saved) == 1  # only epoch 1's weights were kept as the best
+    final = model.ensemble.state_dict()
+    assert saved[0].keys() == final.keys()
+    assert all(torch.equal(saved[0][k], final[k]) for k in final)  # and they are what the model ends with
