@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -378,6 +379,7 @@ def test_video_of_a_checkpoint(cli, trained_cheetah, tmp_path):
         ("cartpole", "has no renderer"),
         ("no_checkpoint", "has no model checkpoints"),
         ("bad_step", "no checkpoint at step 7"),
+        ("broken_checkpoint", "cannot load the model checkpoint"),
     ],
 )
 def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragment):
@@ -392,10 +394,70 @@ def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragme
         (run / "config.yaml").write_text((trained_cheetah / "config.yaml").read_text())
     elif setup == "bad_step":
         run, args = trained_cheetah, ["--checkpoint", "7"]
+    elif setup == "broken_checkpoint":  # a copy cut short
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "config.yaml").write_text((trained_cheetah / "config.yaml").read_text())
+        whole = (trained_cheetah / "checkpoints" / "model_00000030.pt").read_bytes()
+        (run / "checkpoints" / "model_00000030.pt").write_bytes(whole[: len(whole) // 2])
     result = cli("video", str(run), *args, cwd=tmp_path)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], result.stderr
+
+
+class _FakeVideoEnv:
+    """Just enough of an environment for render._write_episodes; fails at step ``fail_at``."""
+
+    def __init__(self, fail_at=None):
+        self.unwrapped = self
+        self.metadata = {"render_fps": 10}
+        self.fail_at, self.t = fail_at, 0
+
+    def reset(self, seed=None):
+        self.t = 0
+        return np.zeros(2), {}
+
+    def render(self):
+        return np.zeros((8, 8, 3), dtype=np.uint8)
+
+    def step(self, action):
+        self.t += 1
+        if self.t == self.fail_at:
+            raise KeyboardInterrupt
+        return np.zeros(2), 1.0, False, self.t == 3, {}
+
+
+class _FakeImageio:
+    @staticmethod
+    def get_writer(path, fps, macro_block_size):
+        class Writer:
+            def __enter__(self):
+                self.handle = open(path, "wb")
+                return self
+
+            def append_data(self, frame):
+                self.handle.write(frame.tobytes())
+
+            def __exit__(self, *exc):
+                self.handle.close()
+
+        return Writer()
+
+
+def test_a_video_is_renamed_into_place_only_when_every_episode_is_written(tmp_path):
+    """Frames go to a hidden partial file beside the mp4: an interrupted video leaves neither a
+    truncated mp4 nor the partial file; a finished one is the mp4 alone."""
+    from mbexplore.render import _write_episodes
+
+    agent = types.SimpleNamespace(reset=lambda: None, act=lambda obs: np.zeros(1))
+    out = tmp_path / "videos" / "model.mp4"
+    out.parent.mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        _write_episodes(_FakeImageio, _FakeVideoEnv(fail_at=2), agent, out, episodes=2, seed=0)
+    assert list(out.parent.iterdir()) == []
+    assert _write_episodes(_FakeImageio, _FakeVideoEnv(), agent, out, episodes=2, seed=0) == [3.0, 3.0]
+    assert [p.name for p in out.parent.iterdir()] == ["model.mp4"]
+    assert out.stat().st_size == 2 * 4 * 8 * 8 * 3  # two episodes of a reset frame and three steps
 
 
 def test_video_with_a_mujoco_gl_mujoco_does_not_know_is_one_line(cli, tmp_path, trained_cheetah, monkeypatch):

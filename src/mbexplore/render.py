@@ -17,6 +17,8 @@ or the task has no renderer, it says so in one line (exit status 2).
 from __future__ import annotations
 
 import os
+import pickle
+import secrets
 import subprocess
 import sys
 from pathlib import Path
@@ -102,7 +104,11 @@ def select_gl_backend() -> str:
     failures = []
     for backend in candidates:
         env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
-        probe = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=120)
+        try:
+            probe = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=120)
+        except subprocess.TimeoutExpired:
+            failures.append(f"{backend}: no answer within 120 s")
+            continue
         if probe.returncode == 0:
             os.environ["MUJOCO_GL"] = backend
             os.environ["PYOPENGL_PLATFORM"] = backend
@@ -148,35 +154,53 @@ def make_video(
         raise VideoError(str(err.args[0])) from None
     step, checkpoint_path = find_checkpoint(run_dir, checkpoint)
     try:
-        env = task.make_env()
-    except ConfigError as err:
-        raise VideoError(str(err)) from None
-    if not hasattr(env.unwrapped, "mujoco_renderer"):
-        raise VideoError(f"task {config.task} has no renderer (videos are made for the MuJoCo tasks)")
-    try:
         import imageio.v2 as imageio
         import imageio_ffmpeg  # noqa: F401  (imageio's mp4 writer)
     except ImportError:
         raise VideoError("writing mp4 needs imageio with ffmpeg: pip install 'mbexplore[video]'") from None
-    select_gl_backend()
-    env.unwrapped.render_mode = "rgb_array"
+    try:
+        env = task.make_env()
+    except ConfigError as err:
+        raise VideoError(str(err)) from None
+    try:
+        if not hasattr(env.unwrapped, "mujoco_renderer"):
+            raise VideoError(f"task {config.task} has no renderer (videos are made for the MuJoCo tasks)")
+        try:
+            device = resolve_device("auto")
+            streams = np.random.SeedSequence(seed).spawn(2)
+            model = build_model(config, task, device, seeded_generator(streams[0], torch.device("cpu")))
+            saved = torch.load(checkpoint_path, map_location=device, weights_only=True)
+            model.load_state_dict(saved["model"])
+        except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError) as err:
+            # A truncated or foreign file, or one of a model with other settings than the run's config.
+            first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise VideoError(f"cannot load the model checkpoint {checkpoint_path}: {first_line}") from None
+        model.eval()
+        low = np.asarray(env.action_space.low, dtype=np.float32)
+        high = np.asarray(env.action_space.high, dtype=np.float32)
+        agent = build_mpc_agent(config, task, model, low, high, seeded_generator(streams[1], device))
+        select_gl_backend()
+        env.unwrapped.render_mode = "rgb_array"
+        out_path = Path(out) if out else run_dir / "videos" / f"model_{step:08d}{'_' + variant if variant else ''}.mp4"
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        returns = _write_episodes(imageio, env, agent, out_path, episodes, seed)
+    finally:
+        env.close()
+    return out_path, returns
 
-    device = resolve_device("auto")
-    streams = np.random.SeedSequence(seed).spawn(2)
-    model = build_model(config, task, device, seeded_generator(streams[0], torch.device("cpu")))
-    saved = torch.load(checkpoint_path, map_location=device, weights_only=True)
-    model.load_state_dict(saved["model"])
-    model.eval()
-    low = np.asarray(env.action_space.low, dtype=np.float32)
-    high = np.asarray(env.action_space.high, dtype=np.float32)
-    agent = build_mpc_agent(config, task, model, low, high, seeded_generator(streams[1], device))
 
-    out_path = Path(out) if out else run_dir / "videos" / f"model_{step:08d}{'_' + variant if variant else ''}.mp4"
-    out_path.parent.mkdir(parents=True, exist_ok=True)
+def _write_episodes(imageio, env, agent, out_path: Path, episodes: int, seed: int) -> list[float]:
+    """Plan and render ``episodes`` episodes into ``out_path``; returns their returns.
+
+    The frames go to a hidden file beside it (same suffix, so the writer picks the
+    container), renamed over ``out_path`` only once every episode is written: an
+    interrupted or failed video leaves no truncated mp4 that looks finished.
+    """
+    partial = out_path.with_name(f".{out_path.stem}.{secrets.token_hex(6)}.partial{out_path.suffix}")
     fps = int(env.unwrapped.metadata.get("render_fps", 30))
     returns = []
     try:
-        with imageio.get_writer(out_path, fps=fps, macro_block_size=8) as writer:
+        with imageio.get_writer(partial, fps=fps, macro_block_size=8) as writer:
             for episode in range(episodes):
                 obs, _ = env.reset(seed=seed if episode == 0 else None)  # seeded once, then continuing
                 agent.reset()
@@ -188,6 +212,8 @@ def make_video(
                     done = terminated or truncated
                     writer.append_data(env.render())
                 returns.append(total)
-    finally:
-        env.close()
-    return out_path, returns
+        os.replace(partial, out_path)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    return returns
