@@ -167,6 +167,47 @@ def test_plot_bad_input_is_one_line_and_writes_nothing(run_root, tmp_path, capsy
     assert not (tmp_path / "figs").exists() and (tmp_path / "afile").read_text() == "x"
 
 
+@pytest.mark.parametrize("command", ["plot", "report"])
+@pytest.mark.parametrize("broken", ["lfs_pointer_results", "cut_short_npz"])
+def test_a_broken_thesis_reference_file_is_one_line_naming_it(run_root, tmp_path, capsys, command, broken):
+    """A reference copy with a git-lfs pointer for a results.csv, or an uncertainty log cut short:
+    one line naming the file and --no-reference, exit 2, nothing written."""
+    import shutil
+
+    copy = tmp_path / "reference"
+    shutil.copytree(packaged_reference_dir(), copy)
+    if broken == "lfs_pointer_results":
+        bad = copy / "cartpole" / "pets" / "seed_1" / "results.csv"
+        bad.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:0123\nsize 812\n")
+    else:
+        bad = copy / "cartpole" / "random_uncertainty" / "seed_0" / "uncertainty_log.npz"
+        bad.write_bytes(bad.read_bytes()[:40])
+    out = tmp_path / ("figs" if command == "plot" else "report.html")
+    assert main([command, str(run_root), "--out", str(out), "--reference-dir", str(copy), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"cannot read the thesis reference file {bad}" in err[0] and "--no-reference" in err[0], err
+    assert not out.exists() or (command == "plot" and not any(out.glob("*.png")))
+
+
+def test_a_nan_in_the_thesis_uncertainty_log_leaves_the_rest_of_its_epsilon_curve(tmp_path):
+    """eq. 3.2 on the logged values with a running maximum that skips a NaN (fmax): only that
+    training's eps is missing."""
+    import shutil
+
+    copy = tmp_path / "reference"
+    shutil.copytree(packaged_reference_dir(), copy)
+    path = copy / "cartpole" / "random_uncertainty" / "seed_0" / "uncertainty_log.npz"
+    with np.load(path) as data:
+        arrays = dict(data)
+    clean = ReferenceRuns(copy).epsilon("cartpole", "explore-random")[0][1]
+    arrays["ext"] = np.asarray(arrays["ext"], dtype=float)
+    arrays["ext"][3] = np.nan
+    np.savez(path, **arrays)
+    eps = ReferenceRuns(copy).epsilon("cartpole", "explore-random")[0][1]
+    assert np.isnan(eps[3]) and np.isfinite(np.delete(eps, 3)).all()
+    np.testing.assert_array_equal(np.delete(eps, 3)[:3], clean[:3])
+
+
 def test_a_root_holding_one_run_twice_is_refused_rather_than_averaged_as_two_seeds(run_root, tmp_path, capsys):
     import shutil
 

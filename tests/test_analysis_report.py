@@ -156,6 +156,17 @@ def test_packaged_thesis_logs_reproduce_the_reference_readme_table():
     assert len(list(packaged_reference_dir().glob("*/*/seed_*/results.csv"))) == 36
 
 
+def test_a_mark_never_scores_the_random_trials_episodes():
+    """Episodes ending inside the random trial (here its 200 steps) are not the agent's: a mark's
+    window, and its fall-back to the last episode before it, start after the trial."""
+    x, returns = np.array([100.0, 200.0, 260.0, 400.0]), np.array([5.0, 6.0, 50.0, 60.0])
+    assert score_at(x, returns, 250, 100) == 6.0  # what a window reaching into the trial scored
+    assert np.isnan(score_at(x, returns, 250, 100, after=200))
+    assert score_at(x, returns, 300, 150, after=200) == 50.0
+    assert score_at(x, returns, 420, 50, after=200) == 60.0
+    assert score_at(x, returns, 399, 100, after=200) == 50.0  # the last one before, not the trial's
+
+
 def test_bootstrap_interval_is_seeded_and_needs_two_values():
     values = np.array([1.0, 4.0, 2.0, 8.0, 5.0])
     assert bootstrap_iqm_interval(values) == bootstrap_iqm_interval(values)

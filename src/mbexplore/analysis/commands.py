@@ -199,6 +199,7 @@ def cmd_sweep(args) -> int:
 def cmd_plot(args) -> int:
     """The chapter-5 figure set of a run root, as PNG and PDF."""
     from mbexplore.analysis.plots import make_figures
+    from mbexplore.analysis.reference import ThesisReferenceError
     from mbexplore.analysis.runs import discover_runs
 
     try:
@@ -211,7 +212,10 @@ def cmd_plot(args) -> int:
         runs = discover_runs(args.root)
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
-    figures = make_figures(runs, args.x, reference, smoothing=args.smooth)
+    try:
+        figures = make_figures(runs, args.x, reference, smoothing=args.smooth)
+    except ThesisReferenceError as err:
+        return _fail(f"{err} (--no-reference plots without it)")
     if not figures:
         return _fail(f"the runs under {args.root} have no data to plot yet (no finished episode)")
     try:
@@ -288,6 +292,7 @@ def _report_command(args) -> str:
 
 def cmd_report(args) -> int:
     """One self-contained HTML report: figures, tables at the thesis's marks, configs."""
+    from mbexplore.analysis.reference import ThesisReferenceError
     from mbexplore.analysis.report import build_report, write_report
     from mbexplore.analysis.runs import discover_runs
 
@@ -302,8 +307,11 @@ def cmd_report(args) -> int:
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     command = _report_command(args)
-    report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference,
-                          smoothing=args.smooth)
+    try:
+        report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference,
+                              smoothing=args.smooth)
+    except ThesisReferenceError as err:
+        return _fail(f"{err} (--no-reference reports without it)")
     try:
         write_report(report, out)
     except OSError as err:

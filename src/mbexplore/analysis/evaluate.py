@@ -9,9 +9,13 @@ task's reward, or a transfer variant's, and no exploration term: the thesis's
 The return of an episode is the environment's reward. For a reward variant,
 a task that provides an environment for it (``Task.make_variant_env``) is
 evaluated there; otherwise the variant's torch reward is summed over the real
-transitions ``(action, next_obs)``, which is by construction the reward such an
-environment would pay (rewards are functions of the action and the next
-state; the dynamics and the termination are the task's).
+transitions ``(action, next_obs)``: the reward such an environment would pay
+where the variant's planning reward equals its environment's (rewards are
+functions of the action and the next state; the dynamics and the termination
+are the task's). A variant whose environment pays otherwise on some step (as
+cart-pole's pays 1 on the falling step, its planning reward 0) needs its own
+``make_variant_env`` to be scored as that environment pays; the built-in
+variants (half-cheetah's and walker2d's) all have one.
 
 Episode ``i`` of an evaluation uses environment and planner seeds derived
 from ``(seed, i)``, the same for every checkpoint, so checkpoints are compared

@@ -14,6 +14,8 @@ includes the trial.
 from __future__ import annotations
 
 import os
+import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -100,6 +102,21 @@ def find_reference_dir(option: str | Path | None = None) -> Path:
     return packaged_reference_dir()
 
 
+class ThesisReferenceError(ValueError):
+    """A thesis reference file that cannot be read (one line for the user)."""
+
+
+@contextmanager
+def _reading(path: Path):
+    """Turn what a broken reference file raises (a git-lfs pointer, a cut-short copy, a column
+    missing) into one :class:`ThesisReferenceError` line naming the file."""
+    try:
+        yield
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        detail = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise ThesisReferenceError(f"cannot read the thesis reference file {path}: {detail}") from None
+
+
 @dataclass
 class ReferenceRuns:
     """The thesis's runs in one reference folder."""
@@ -125,9 +142,11 @@ class ReferenceRuns:
         settings = self.settings(task)
         curves = []
         for seed_dir in self.seeds(task, agent):
-            data = np.genfromtxt(seed_dir / "results.csv", delimiter=",", names=True)
-            data = np.atleast_1d(data)
-            curves.append((data["env_step"].astype(float) + settings.trial_length, data["episode_reward"].astype(float)))
+            path = seed_dir / "results.csv"
+            with _reading(path):
+                data = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True))
+                steps, returns = data["env_step"].astype(float), data["episode_reward"].astype(float)
+            curves.append((steps + settings.trial_length, returns))
         return curves
 
     def epsilon(self, task: str, agent: str) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -143,9 +162,12 @@ class ReferenceRuns:
             path = seed_dir / "uncertainty_log.npz"
             if not path.is_file() or agent not in ("explore-random", "explore-policy"):
                 continue
-            with np.load(path) as data:
+            with _reading(path), np.load(path) as data:
                 ext = np.asarray(data["ext"], dtype=float)
-            eps = np.clip(ext / np.maximum.accumulate(ext), 0.0, 1.0)
+            # fmax: a NaN entry (a broken evaluation) leaves the running maximum as it was, as our
+            # own eq. 3.2 does, rather than turning every later eps into NaN.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                eps = np.clip(ext / np.fmax.accumulate(ext), 0.0, 1.0)
             steps = settings.trial_length + settings.freq_train_model * np.arange(ext.size, dtype=float)
             curves.append((steps, eps))
         return curves

@@ -58,13 +58,14 @@ def marks_for(task: str, runs: Sequence[RunRecord]) -> list[Mark]:
     return [Mark(m, max(0.1 * m, float(trial)), False) for m in marks]
 
 
-def score_at(x: np.ndarray, returns: np.ndarray, step: float, window: float) -> float:
-    """Mean return of the episodes ending in ``(step - window, step]``, else of the last one before."""
+def score_at(x: np.ndarray, returns: np.ndarray, step: float, window: float, after: float = -np.inf) -> float:
+    """Mean return of the episodes ending in ``(step - window, step]``, else of the last one before;
+    only episodes ending after ``after`` count (the random trial's are not the agent's)."""
     x, returns = np.asarray(x, float), np.asarray(returns, float)
-    inside = (x > step - window) & (x <= step)
+    inside = (x > max(step - window, after)) & (x <= step)
     if inside.any():
         return float(returns[inside].mean())
-    before = x <= step
+    before = (x > after) & (x <= step)
     return float(returns[before][-1]) if before.any() else float("nan")
 
 
@@ -153,7 +154,7 @@ def mark_table(
                     continue
                 results = run.results()
                 x = results["env_step"] if x_axis == "train" else results["total_env_steps"]
-                score = score_at(x, results["episode_reward"], step, mark.window)
+                score = score_at(x, results["episode_reward"], step, mark.window, after=run.config.train.random_steps)
                 if np.isfinite(score):
                     scores.append(score)
                     other = results["total_env_steps"] if x_axis == "train" else results["env_step"]
@@ -167,7 +168,8 @@ def mark_table(
             settings = reference.settings(task)
             for agent in agents:
                 seeds = reference.returns(task, agent)
-                values = [score_at(x, y, mark.label + settings.trial_length, mark.window) for x, y in seeds]
+                values = [score_at(x, y, mark.label + settings.trial_length, mark.window, after=settings.trial_length)
+                          for x, y in seeds]
                 values = [v for v in values if np.isfinite(v)]
                 if values:
                     row.thesis[agent] = float(np.mean(values))
