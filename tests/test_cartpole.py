@@ -117,3 +117,27 @@ def test_task_metadata():
     assert task.obs_dim == env.observation_space.shape[0] == 4
     assert task.action_dim == env.action_space.shape[0] == 1
     assert task.model_input_obs_dim == 4
+
+
+def test_a_variant_without_an_environment_can_be_planned_with_but_not_trained_on(monkeypatch):
+    """A user task with a planning-only reward variant: for_variant refuses training on it with a
+    line that says why (it was reported as an unknown variant); an unknown name stays a KeyError."""
+    import dataclasses
+
+    import pytest
+
+    import mbexplore.tasks as tasks
+    from mbexplore.config import ConfigError
+
+    double = lambda a, s: 2.0 * cartpole_reward(a, s)  # noqa: E731
+    task = dataclasses.replace(cartpole_task(), reward_variants={"double": double})
+    assert task.reward("double") is double
+    with pytest.raises(ValueError, match="cannot train on its reward variant 'double': it has no environment"):
+        task.for_variant("double")
+    with pytest.raises(KeyError, match="unknown reward variant 'triple'"):
+        task.for_variant("triple")
+    monkeypatch.setitem(tasks.TASKS, "cartpole", lambda trial_length=200: task)
+    with pytest.raises(ConfigError, match="cannot train on its reward variant 'double'"):
+        tasks.get_task("cartpole:double", 200)
+    with pytest.raises(ConfigError, match=r"unknown reward variant 'triple' for task cartpole \(allowed: double\)"):
+        tasks.get_task("cartpole:triple", 200)

@@ -150,7 +150,7 @@ def make_video(
         task = get_task(config.task, config.train.trial_length).for_variant(variant)
     except ConfigError as err:
         raise VideoError(str(err)) from None
-    except KeyError as err:
+    except (KeyError, ValueError) as err:
         raise VideoError(str(err.args[0])) from None
     step, checkpoint_path = find_checkpoint(run_dir, checkpoint)
     try:

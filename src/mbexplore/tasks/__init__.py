@@ -47,6 +47,8 @@ def get_task(name: str, trial_length: int) -> Task:
         raise ConfigError(
             f"unknown reward variant '{variant}' for task {base} (allowed: {', '.join(allowed) or 'none'})"
         ) from None
+    except ValueError as err:  # a variant the task can plan with but has no environment for
+        raise ConfigError(str(err)) from None
 
 
 def canonical_task_name(name: str) -> str:

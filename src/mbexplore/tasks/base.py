@@ -111,14 +111,18 @@ class Task:
         Planning (``reward_fn``) and the environment (``make_env``) both use the
         variant's reward; termination, dims and preprocessing stay the task's.
         The result is named ``<task>:<variant>``, as on the command line.
-        ``None`` or ``"default"`` returns the task itself.
+        ``None`` or ``"default"`` returns the task itself. KeyError for an unknown
+        variant; ValueError for a task without ``make_variant_env``.
         """
         if variant is None or variant == "default":
             return self
         variant = self.variant_name(variant)
         reward_fn = self.reward(variant)
         if self.make_variant_env is None:
-            raise KeyError(f"task {self.name} cannot train on its reward variant '{variant}' (no environment for it)")
+            raise ValueError(
+                f"task {self.name} cannot train on its reward variant '{variant}': it has no environment that pays "
+                "it (Task.make_variant_env); evaluate with it instead (mbexplore evaluate --task)"
+            )
         make_variant_env = self.make_variant_env
         return replace(
             self,
