@@ -416,6 +416,28 @@ def test_a_run_object_interrupted_inside_a_step_is_refused_and_the_run_resumes_e
     assert _rows(run_dir) == _rows(reference)
 
 
+def test_an_icem_run_paused_mid_episode_resumes_exactly(tmp_path):
+    """iCEM carries its elites from step to step within an episode: they are checkpointed with the
+    agent, so a run paused mid-episode goes on as the uninterrupted one (the model's losses, which
+    depend on every state collected, match to the bit)."""
+    from mbexplore.config import load_config
+    from mbexplore.runner.api import resume_run, start_run
+
+    icem = {"planner.optimizer": "icem", "planner.num_iterations": "2", "planner.keep_elite_fraction": "0.5",
+            "train.num_steps": "260"}
+    overrides = [o for o in TINY_OVERRIDES if o.partition("=")[0] not in icem] + [f"{k}={v}" for k, v in icem.items()]
+    config = lambda: load_config("cartpole", "pets", preset="tiny", overrides=overrides)  # noqa: E731
+    reference = tmp_path / "reference"
+    start_run(config(), reference).run(progress=False)
+    paused = tmp_path / "paused"
+    run = start_run(config(), paused)
+    run.run(progress=False, until=207)
+    assert run.mpc_agent.optimizer.kept_elites is not None  # paused with elites to carry on
+    resume_run(paused).run(progress=False)
+    assert _rows(paused) == _rows(reference)
+    assert len(_model_rows(reference)) >= 2 and _model_rows(paused) == _model_rows(reference)
+
+
 def test_a_run_object_interrupted_in_its_until_save_is_refused_as_interrupted_and_resumes_exactly(tmp_path):
     """Ctrl-C inside the save that --until makes (after the state, before status.json) is no other
     process: run() again says the object was interrupted, and resume_run continues exactly."""
