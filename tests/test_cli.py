@@ -206,3 +206,23 @@ def test_ctrl_c_while_a_run_is_being_set_up_says_how_to_go_on(tmp_path, monkeypa
     monkeypatch.setattr(api, "resume_run", interrupted)
     assert main(["train", "--resume", str(out), "--quiet"]) == 130
     assert capsys.readouterr().err.strip() == f"interrupted before training began; start it again with: mbexplore train --resume {out}"
+
+
+def test_the_random_agent_trains_no_model_and_has_none_to_evaluate(tmp_path, capsys):
+    """`--agent random`: the thesis's random baseline acts uniformly, logs its episodes, saves no model;
+    evaluate and uncertainty say in one line that it has nothing to score."""
+    from mbexplore.cli import main
+
+    run = tmp_path / "run"
+    assert main(["train", "cartpole", "--agent", "random", "--steps", "250", *TINY, "--out", str(run)]) == 0
+    with open(run / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and all(float(r["episode_reward"]) == int(r["episode_reward"].split(".")[0]) > 0 for r in rows)
+    assert not list((run / "checkpoints").glob("model_*.pt"))
+    assert (run / "model_train.csv").read_text().count("\n") == 1  # its header: no training
+    assert (run / "checkpoints" / "state.pt").is_file()
+    capsys.readouterr()
+    for command in (["evaluate", str(run)], ["uncertainty", str(run)]):
+        assert main(command) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "a random-agent run has no model" in err[0], err
