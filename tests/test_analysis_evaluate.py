@@ -189,6 +189,7 @@ def test_a_variant_without_its_own_environment_is_scored_with_its_torch_reward(t
         (["dynamics.hidden_size=3"], "cannot apply to a checkpoint evaluation"),
         (["planner.horizon=0"], "planner.horizon"),
         (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--seed", "-2"], "--seed must be >= 0 (got -2)"),
     ],
 )
 def test_evaluate_bad_input_is_one_line_and_writes_nothing(checkpointed_run, capsys, extra, fragment):

@@ -154,6 +154,8 @@ def test_plot_command_writes_png_and_pdf(run_root, tmp_path, capsys):
         (["plot", "{root}", "--out", "{out}", "--smooth", "nan"], "--smooth must be a number >= 0 (got nan)"),
         (["plot", "{root}", "--out", "{afile}/figs"], "is a file, not a folder"),
         (["report", "{root}", "--out", "{afile}/r.html"], "is a file, not a folder"),
+        (["plot", "{root}", "--out", "{afile}"], "is a file; give a folder for the figures"),
+        (["report", "{root}", "--out", "{empty}"], "is a folder; give a file name such as report.html"),
     ],
 )
 def test_plot_bad_input_is_one_line_and_writes_nothing(run_root, tmp_path, capsys, args, fragment):

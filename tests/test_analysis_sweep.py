@@ -222,6 +222,12 @@ def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, mo
          "train.num_steps is set twice, as 'train.num_steps=9' and 'train.num_steps=20'; --steps N is"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--workers", "2"],
          "--workers applies to --backend local"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--preset", "tiny", "stray"],
+         "unexpected argument 'stray' (overrides are key=value"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--cpus-per-run", "2"],
+         "--cpus-per-run applies to --backend ray"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--refresh", "0"],
+         "--max-retries must be >= 0 and --refresh > 0"),
     ],
 )
 def test_sweep_bad_input_starts_nothing(tmp_path, capsys, args, fragment):

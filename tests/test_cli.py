@@ -35,6 +35,11 @@ TINY = ["--preset", "tiny", "--quiet"]
          "train.num_steps is set twice, as 'train.num_steps=9' and 'train.num_steps=20'; --steps N is"),
         (["train", "cartpole", "--device", "cpu", "device=auto"], "device is set twice, as 'device=cpu' and 'device=auto'"),
         (["train", "cartpole", "planner.horizon=5", "planner.horizon=6"], "planner.horizon is set twice"),
+        (["train", "--resume"], "--resume needs a run directory: mbexplore train --resume RUN_DIR"),
+        (["train", "cartpole", "planner.horizon=3", "--resume"], "overrides cannot be combined with --resume"),
+        (["train", "cartpole", "--config", "/nonexistent/mine.yaml"], "config file '/nonexistent/mine.yaml' does not exist"),
+        (["train", "cartpole", "dynamics.min_logvar=1", "dynamics.max_logvar=0.5"],
+         "min_logvar (1.0) must be smaller than max_logvar (0.5)"),
     ],
 )
 def test_bad_input_exits_nonzero_with_one_line_and_no_run_dir(cli, tmp_path, args, fragment):

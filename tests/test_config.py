@@ -125,6 +125,19 @@ def test_a_config_file_that_is_no_text_is_one_line(tmp_path):
         assert str(info.value) == f"cannot read {path}: not a UTF-8 text (YAML) file"
 
 
+def test_a_config_file_naming_another_task_agent_or_preset_than_the_command_line_is_refused(tmp_path):
+    path = tmp_path / "mine.yaml"
+    for line, fragment in [("task: reacher", "'task: reacher' conflicts with the command line ('cartpole')"),
+                           ("agent: explore-random", "'agent: explore-random' conflicts with the command line ('pets')"),
+                           ("preset: tiny", "'preset: tiny' conflicts with the command line ('thesis')")]:
+        path.write_text(line + "\n")
+        with pytest.raises(ConfigError) as info:
+            load_config("cartpole", "pets", config_file=path, known_tasks=KNOWN)
+        assert str(info.value) == f"{path}: {fragment}"
+    path.write_text("task: cartpole\nagent: pets\n")  # the same as the command line: fine
+    assert load_config("cartpole", "pets", config_file=path, known_tasks=KNOWN).task == "cartpole"
+
+
 def test_yaml_file_applies_before_overrides(tmp_path):
     path = tmp_path / "mine.yaml"
     path.write_text("planner:\n  population_size: 100\n  horizon: 10\n")

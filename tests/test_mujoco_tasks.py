@@ -380,6 +380,8 @@ def test_video_of_a_checkpoint(cli, trained_cheetah, tmp_path):
         ("no_checkpoint", "has no model checkpoints"),
         ("bad_step", "no checkpoint at step 7"),
         ("broken_checkpoint", "cannot load the model checkpoint"),
+        ("checkpoint_word", "--checkpoint must be a step number or final, got 'latest'"),
+        ("no_episodes", "--episodes must be at least 1, got 0"),
     ],
 )
 def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragment):
@@ -394,6 +396,10 @@ def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragme
         (run / "config.yaml").write_text((trained_cheetah / "config.yaml").read_text())
     elif setup == "bad_step":
         run, args = trained_cheetah, ["--checkpoint", "7"]
+    elif setup == "checkpoint_word":
+        run, args = trained_cheetah, ["--checkpoint", "latest"]
+    elif setup == "no_episodes":
+        run, args = trained_cheetah, ["--episodes", "0"]
     elif setup == "broken_checkpoint":  # a copy cut short
         (run / "checkpoints").mkdir(parents=True)
         (run / "config.yaml").write_text((trained_cheetah / "config.yaml").read_text())

@@ -271,6 +271,11 @@ def test_a_run_of_another_device_is_refused_on_resume_with_one_line_and_left_as_
     after = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.name != ".lock"}
     assert after == before and directory.trainer() is None
 
+    state["device_type"], state["version"] = "cpu", -1  # a checkpoint of another format
+    torch.save(state, directory.state_path)
+    with pytest.raises(RuntimeError, match=r"state.pt: checkpoint version -1 is not \d+"):
+        resume_run(run_dir)
+
     config_text = directory.config_path.read_text()
     directory.config_path.write_text(config_text.replace("device: cpu", "device: cuda"))
     with pytest.raises(RunDirectoryError, match="trains on 'cuda' .* resume it on a machine where torch sees a CUDA"):

@@ -109,7 +109,7 @@ class DynamicsConfig(_Section):
                 f"num_elites ({self.num_elites}) must be <= ensemble_size ({self.ensemble_size})"
             )
         if self.min_logvar >= self.max_logvar:
-            raise ValueError("min_logvar must be smaller than max_logvar")
+            raise ValueError(f"min_logvar ({self.min_logvar}) must be smaller than max_logvar ({self.max_logvar})")
         return self
 
 
