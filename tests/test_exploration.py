@@ -523,3 +523,28 @@ def test_a_run_saved_before_pi_u_had_its_own_generator_resumes_exactly(tmp_path)
     again.run(progress=False)
     assert _rows(cut_dir.path / "results.csv") == _rows(reference_dir.path / "results.csv")
     assert _rows(cut_dir.path / "uncertainty.csv") == _rows(reference_dir.path / "uncertainty.csv")
+
+
+def test_every_exploration_setting_reaches_the_run_it_configures(tmp_path):
+    """The exploration keys (and the trainer's bootstrap, the random trial's length) are honoured
+    by the TrainingRun they build, not only validated: each lands where the loop reads it."""
+    from mbexplore.exploration.objective import MAPS, REWARD_MAPS
+
+    config = load_config("cartpole", "explore-policy", preset="tiny", overrides=[
+        "device=cpu", "exploration.uncertainty_map=sqrt", "exploration.reward_map=tanh",
+        "exploration.normalize_variance=true", "exploration.num_uncertainty_trajectories=2",
+        "exploration.uncertainty_sample_freq=150", "exploration.adaptive_uncertainty_freq=false",
+        "exploration.epsilon_smoothing=0.25", "model_training.bootstrap=false", "train.initial_exploration_steps=120",
+    ])
+    directory = RunDirectory(tmp_path / "run")
+    directory.path.mkdir()
+    run = TrainingRun(config, directory)
+    assert run.objective.phi is MAPS["sqrt"] and run.objective.reward_map is REWARD_MAPS["tanh"]
+    assert run.model.normalize_disagreement is True
+    assert run.epsilon_schedule.smoothing == 0.25
+    assert (run.sampling.frequency, run.sampling.adaptive) == (150, False)
+    assert run.sampling.num_steps == config.train.num_steps - 120  # counted after the 120-step random trial
+    assert run.model_trainer.bootstrap is False
+    assert run.unc_agent is not run.mpc_agent and run.unc_agent.sampler.step_objective is None  # pi_u: reward only
+    run.sampling.collected(300, epsilon=0.01)  # not adaptive: the interval stays
+    assert run.sampling.frequency == 150

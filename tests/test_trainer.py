@@ -185,3 +185,19 @@ def test_an_improving_epoch_moves_every_members_best_as_mbrl_lib_does(monkeypatc
     final = model.ensemble.state_dict()
     assert saved[0].keys() == final.keys()
     assert all(torch.equal(saved[0][k], final[k]) for k in final)  # and they are what the model ends with
+
+
+def test_without_bootstrap_every_member_trains_on_the_same_data(monkeypatch):
+    """bootstrap=False: each member's batches are the whole training split in one order (PETS
+    without its bootstrap); with it, each member draws its own resample."""
+    model = _model(ensemble_size=3)
+    obs, action, next_obs = _linear_data(n=48)
+    real = model.ensemble.gaussian_nll
+    seen = {False: [], True: []}
+    for bootstrap in (False, True):
+        monkeypatch.setattr(model.ensemble, "gaussian_nll",
+                            lambda x, y, b=bootstrap: seen[b].append(x.detach().clone()) or real(x, y))
+        EnsembleTrainer(model, batch_size=16, num_epochs=1, patience=5, bootstrap=bootstrap).fit(
+            obs, action, next_obs, np.random.default_rng(0))
+    assert seen[False] and all(torch.equal(x[0], x[m]) for x in seen[False] for m in (1, 2))  # (B, b, in)
+    assert any(not torch.equal(x[0], x[1]) for x in seen[True])
