@@ -231,3 +231,13 @@ def test_the_random_agent_trains_no_model_and_has_none_to_evaluate(tmp_path, cap
         assert main(command) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "a random-agent run has no model" in err[0], err
+
+
+def test_main_called_from_python_leaves_the_callers_warning_display_as_it_was(capsys):
+    import warnings
+
+    from mbexplore.cli import main
+
+    before = warnings.showwarning
+    assert main(["tasks"]) == 0
+    assert warnings.showwarning is before

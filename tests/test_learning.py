@@ -19,3 +19,32 @@ def test_tiny_preset_solves_cartpole(cli, tmp_path):
     learned = [float(r["episode_reward"]) for r in rows if int(r["env_step"]) > 200]
     assert max(random_trial) < 100, "random actions should not balance the pole"
     assert max(learned) == 200.0, f"no 200-return episode within 600 steps: {learned}"
+
+
+def _first_solved_step(out) -> int | None:
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    return next((int(r["env_step"]) for r in rows if int(r["env_step"]) > 200 and float(r["episode_reward"]) == 200.0),
+                None)
+
+
+@pytest.mark.expensive
+def test_tiny_preset_explore_random_solves_cartpole(cli, tmp_path):
+    """The exploration agent (eq. 3.3, adaptive eps) with the `tiny` preset also balances the pole for
+    a whole episode within 600 steps: exploring does not keep it from learning the task."""
+    out = tmp_path / "run"
+    result = cli("train", "cartpole", "--agent", "explore-random", "--preset", "tiny", "--seed", "0", "--quiet",
+                 "device=cpu", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert _first_solved_step(out) is not None, "no 200-return episode within 600 steps"
+
+
+@pytest.mark.expensive
+def test_icem_preset_solves_cartpole_within_800_steps(cli, tmp_path):
+    """`--preset icem` (8.5x fewer model evaluations per step than the thesis's CEM) reaches a
+    200-return episode within 800 steps, the random trial included (benchmarks/RESULTS.md: 553-616)."""
+    out = tmp_path / "run"
+    result = cli("train", "cartpole", "--preset", "icem", "--seed", "0", "--steps", "800", "--quiet", "device=cpu",
+                 "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert _first_solved_step(out) is not None, "no 200-return episode within 800 steps"

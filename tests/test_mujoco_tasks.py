@@ -346,18 +346,22 @@ def trained_cheetah(tmp_path_factory):
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    path = tmp_path_factory.mktemp("video") / "run"
-    config = load_config("halfcheetah", "pets", preset="tiny",
-                         overrides=["train.num_steps=60", "train.trial_length=30", "train.freq_model_checkpoint=30"])
-    start_run(config, path).run(progress=False)
-    torch.set_num_threads(threads)
+    try:
+        path = tmp_path_factory.mktemp("video") / "run"
+        config = load_config("halfcheetah", "pets", preset="tiny",
+                             overrides=["train.num_steps=60", "train.trial_length=30", "train.freq_model_checkpoint=30"])
+        start_run(config, path).run(progress=False)
+    finally:
+        torch.set_num_threads(threads)
     return path
 
 
-def test_video_of_a_checkpoint(cli, trained_cheetah, tmp_path):
+def test_video_of_a_checkpoint(cli, trained_cheetah, tmp_path, monkeypatch):
     from mbexplore.render import VideoError, select_gl_backend
 
     pytest.importorskip("imageio_ffmpeg")
+    for key in ("MUJOCO_GL", "PYOPENGL_PLATFORM"):  # select_gl_backend sets them: restored after the test
+        monkeypatch.setenv(key, os.environ[key]) if key in os.environ else monkeypatch.delenv(key, raising=False)
     try:
         select_gl_backend()
     except VideoError as err:

@@ -9,7 +9,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -28,6 +27,20 @@ def _model_rows(run: Path) -> list[dict]:
         return [{k: v for k, v in row.items() if k != "duration_s"} for row in csv.DictReader(f)]
 
 
+SIGKILL_AT_STEP_320 = """
+import os, signal, sys
+from mbexplore.runner import loop
+one_step = loop.TrainingRun._one_step
+def killed_at_320(self, bar):
+    if self.env_step == 320:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return one_step(self, bar)
+loop.TrainingRun._one_step = killed_at_320
+from mbexplore.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 @pytest.mark.slow
 def test_sigkill_then_resume_gives_the_uninterrupted_results(cli, tmp_path):
     reference = tmp_path / "reference"
@@ -35,23 +48,12 @@ def test_sigkill_then_resume_gives_the_uninterrupted_results(cli, tmp_path):
     assert done.returncode == 0, done.stderr
 
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "mbexplore", *ARGS, "--out", str(killed)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
-    deadline = time.time() + 300
-    status = {}
-    while time.time() < deadline:  # wait until a checkpoint past the random trial exists, then a bit more
-        try:
-            status = json.loads((killed / "status.json").read_text())
-        except (OSError, json.JSONDecodeError):
-            status = {}
-        if status.get("env_step", 0) >= 300 or proc.poll() is not None:
-            break
-        time.sleep(0.05)
-    time.sleep(0.7)
-    assert proc.poll() is None, "the run finished before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert json.loads((killed / "status.json").read_text())["status"] == "running"
+    # The child kills itself with SIGKILL at a fixed step (past the checkpoint at 300, before the one
+    # at 400), however fast the machine: what a kill -9 or the OOM killer does, at a known point.
+    result = subprocess.run([sys.executable, "-c", SIGKILL_AT_STEP_320, *ARGS, "--out", str(killed)],
+                            capture_output=True, text=True, timeout=600, env=dict(os.environ))
+    assert result.returncode == -signal.SIGKILL, result.stderr
+    assert json.loads((killed / "status.json").read_text())["env_step"] == 300  # its last checkpoint
 
     resumed = cli("train", "--resume", str(killed))
     assert resumed.returncode == 0, resumed.stderr
@@ -144,8 +146,10 @@ def test_a_run_names_its_trainer_only_while_one_lives(tmp_path):
     held.release()
     assert directory.trainer() is None
     # kill -9 leaves the file as it was: a pid whose process has ended is no trainer.
-    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    dead_pid = int(ended.stdout)
+    # A pid above the kernel's pid_max is no process and can never become one (an ended child's
+    # pid could be reused meanwhile).
+    pid_max = Path("/proc/sys/kernel/pid_max")
+    dead_pid = int(pid_max.read_text()) + 1 if pid_max.is_file() else 2**22 + 1
     directory.lock_path.write_text(f"{dead_pid} {socket.gethostname()}\n")
     assert directory.trainer() is None
     # A lock written by an earlier version (the pid alone) of a live process.

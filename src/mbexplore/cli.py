@@ -239,12 +239,17 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"unrecognized arguments: {' '.join(unknown)} (see {where} --help)")
     if extra:
         args.items = list(args.items) + extra
-    warnings.showwarning = _show_warning
     handlers = {"train": cmd_train, "tasks": cmd_tasks, "config": cmd_config}
     handler = handlers.get(args.command) or args.handler
     keep_freed_memory()  # planning reuses freed memory instead of refaulting it (runner/allocator.py)
-    with terminate_as_interrupt():
-        return handler(args)
+    # For this command only: main() called from Python (a notebook, the tests) leaves the
+    # caller's warning display as it found it.
+    previous_show_warning, warnings.showwarning = warnings.showwarning, _show_warning
+    try:
+        with terminate_as_interrupt():
+            return handler(args)
+    finally:
+        warnings.showwarning = previous_show_warning
 
 
 _default_show_warning = warnings.showwarning
