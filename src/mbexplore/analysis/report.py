@@ -137,6 +137,17 @@ def _steps_reached(run: RunRecord, x_axis: str) -> float:
     return float(steps) if x_axis == "train" else float(run.total_steps_at(np.array([steps]))[0])
 
 
+def _step_on_the_other_axis(run: RunRecord, step: float, x_axis: str) -> float:
+    """Where ``step`` of the table's axis lies on the other one: all interactions at a training
+    step, or the training step at which the interactions reach ``step`` (D_unc collections jump
+    the total, so interpolating between episode ends would miss them)."""
+    if x_axis == "train":
+        return float(run.total_steps_at(np.array([step]))[0])
+    training = np.arange(int(run.training_steps()) + 1, dtype=float)
+    index = np.searchsorted(run.total_steps_at(training), step, side="right") - 1
+    return float(training[max(int(index), 0)])
+
+
 def mark_table(
     task: str, runs_by_agent: dict[str, list[RunRecord]], x_axis: str, reference: ReferenceRuns | None = None
 ) -> MarkTable:
@@ -157,8 +168,7 @@ def mark_table(
                 score = score_at(x, results["episode_reward"], step, mark.window, after=run.config.train.random_steps)
                 if np.isfinite(score):
                     scores.append(score)
-                    other = results["total_env_steps"] if x_axis == "train" else results["env_step"]
-                    other_steps.append(float(np.interp(step, x, other)) if x.size else float("nan"))
+                    other_steps.append(_step_on_the_other_axis(run, step, x_axis))
                 row = row or MarkRow(mark, step)
             if scores:
                 row.cells[agent] = MarkCell(np.asarray(scores), float(np.mean(other_steps)))
