@@ -242,6 +242,20 @@ def test_transfer_bars_compare_seeds_at_one_checkpoint(run_root):
     assert "(checkpoint 1,400)" in transfer.figure.axes[0].get_title()
 
 
+def test_transfer_bars_at_different_checkpoints_say_which(run_root):
+    """Every explore-random seed evaluated v2 at a later checkpoint than pets's latest: each bar
+    stands at its own latest common checkpoint, and the figure says which, bar by bar."""
+    for seed in SEEDS["explore-random"]:
+        with open(run_root / "cartpole" / "explore-random" / f"seed_{seed}" / "evaluation.csv", "a") as handle:
+            handle.write("2000,v2,0,-5.0,7\n")
+    transfer = figures_by_kind(make_figures(discover_runs(run_root), "train", None))["transfer"]
+    assert "(checkpoints differ, see below)" in transfer.figure.axes[0].get_title()
+    [warning] = transfer.warnings
+    assert "explore-random on v2 at 2,000" in warning and "pets on v2 at 1,400" in warning
+    v2 = next(b for b in transfer.bars if b.group == "v2" and b.label == "explore-random")
+    assert v2.mean == -5.0
+
+
 def test_plot_rejects_an_unknown_axis(run_root, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["plot", str(run_root), "--out", str(tmp_path / "figs"), "--x", "wall"])

@@ -136,17 +136,30 @@ def test_ray_sweep_on_a_loopback_cluster(tmp_path, monkeypatch):
 
 
 def _processes_titled(fragment: str) -> list[int]:
-    """PIDs whose command line (a Ray worker's is its process title) contains ``fragment``."""
-    pids = []
+    """PIDs of this test process's descendants (the private Ray instance's workers, never another
+    session's) whose command line (a Ray worker's is its process title) contains ``fragment``."""
+    parent, titled = {}, []
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
+                with open(f"/proc/{entry}/stat") as handle:  # "pid (comm) state ppid ...": comm may hold spaces
+                    parent[int(entry)] = int(handle.read().rsplit(")", 1)[1].split()[1])
                 with open(f"/proc/{entry}/cmdline", "rb") as handle:
                     if fragment.encode() in handle.read():
-                        pids.append(int(entry))
-            except OSError:
+                        titled.append(int(entry))
+            except (OSError, IndexError, ValueError):
                 continue
-    return pids
+
+    def descends_from_us(pid: int) -> bool:
+        seen = set()
+        while pid in parent and pid not in seen:
+            seen.add(pid)
+            pid = parent[pid]
+            if pid == os.getpid():
+                return True
+        return False
+
+    return [pid for pid in titled if descends_from_us(pid)]
 
 
 @pytest.mark.slow

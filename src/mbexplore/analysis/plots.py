@@ -442,6 +442,7 @@ def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotR
     without it is left out, and the bar says how many seeds it holds)."""
     values: dict[str, dict[str, list[float]]] = {}
     steps_used: set[int] = set()
+    step_of: dict[tuple[str, str], int] = {}
     for agent, runs in runs_by_agent.items():
         by_variant: dict[str, list[dict[int, float]]] = {}
         for run in runs:
@@ -455,17 +456,24 @@ def plot_transfer(task: str, runs_by_agent: dict[str, list[RunRecord]]) -> PlotR
             common = set.intersection(*(set(means) for means in seeds))
             step = max(common) if common else max(max(means) for means in seeds)
             steps_used.add(step)
+            step_of[(agent, variant)] = step
             chosen = [means[step] for means in seeds if step in means]
             values.setdefault(agent, {})[variant] = chosen
     if not values:
         return None
     groups = sorted({v for per_agent in values.values() for v in per_agent}, key=_natural_key)
     agents = agent_order(values)
-    at = f"checkpoint {next(iter(steps_used)):,}" if len(steps_used) == 1 else "latest checkpoint every seed has"
+    at = f"checkpoint {next(iter(steps_used)):,}" if len(steps_used) == 1 else "checkpoints differ, see below"
     figure = _new_figure(f"{task}: transfer to other rewards ({at})",
                          "reward variant", "evaluation return (mean ± std over seeds)")
     ax = figure.axes[0]
     result = PlotResult(figure_stem(task, "transfer"), task, "transfer", figure)
+    if len(steps_used) > 1:
+        # Each bar is the latest checkpoint all of its seeds have: agents trained to other lengths
+        # (or evaluated at other checkpoints) then stand at other steps; say which, bar by bar.
+        result.warnings.append("bars at different checkpoints: " + "; ".join(
+            f"{agent} on {variant} at {step_of[(agent, variant)]:,}"
+            for variant in groups for agent in agents if (agent, variant) in step_of))
     result.bars = _bars_from(values, groups, agents)
     _draw_bars(ax, groups, result.bars, agents, {a: len(r) for a, r in runs_by_agent.items()})
     ax.set_xticklabels(groups)
