@@ -7,7 +7,8 @@ One environment step, in order:
 3. step the environment and store the transition; at an episode's end, log it;
 4. at the end of the random trial and every ``freq_train_model`` steps after
    it: refit the model;
-5. every ``freq_model_checkpoint`` steps: checkpoint.
+5. every ``freq_model_checkpoint`` steps after the random trial (the thesis's
+   code counted its steps from there), and at the run's last step: checkpoint.
 
 Every random draw comes from generators seeded from the run's seed, and all of
 them are saved in the checkpoint with the environment, the model, its Adam
@@ -269,7 +270,10 @@ class TrainingRun:
         trained = self.uses_model and since_random >= 0 and since_random % cfg.freq_train_model == 0
         if trained:
             self.train_model()
-        at_checkpoint = self.env_step % cfg.freq_model_checkpoint == 0 or self.env_step == cfg.num_steps
+        # Model snapshots every freq_model_checkpoint steps after the random trial, as the thesis's
+        # code counted them: its checkpoint 10,000 of half-cheetah is our step 11,000, and so ours.
+        counted = since_random if self.uses_model else self.env_step
+        at_checkpoint = (counted >= 0 and counted % cfg.freq_model_checkpoint == 0) or self.env_step == cfg.num_steps
         # The resume state is also saved after every training, so a killed run
         # redoes at most freq_train_model steps, not freq_model_checkpoint
         # (10,000 on the MuJoCo presets: hours of planning).

@@ -12,7 +12,7 @@ Layout of ``runs/<task>/<agent>/seed_<n>/``::
     evaluation.csv         written by ``mbexplore evaluate`` (its updates serialised by .evaluation.lock)
     checkpoints/
         state.pt           the latest full training state (everything a resume needs)
-        model_<step>.pt    the model at every ``freq_model_checkpoint`` steps
+        model_<step>.pt    the model every ``freq_model_checkpoint`` steps after the random trial
 
 Every file but the append-only CSV logs and TensorBoard's event files is
 written to a temporary name and renamed into place, so a kill at any moment
