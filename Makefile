@@ -8,7 +8,8 @@
 PYTHON ?= python3
 TORCH_VERSION ?= 2.13.0
 VENV := .venv
-STAMP := $(VENV)/.installed
+# The stamp names the torch version, so another TORCH_VERSION reinstalls into the venv.
+STAMP := $(VENV)/.installed-torch-$(TORCH_VERSION)
 PYTEST_ARGS ?=
 
 .PHONY: setup train test clean

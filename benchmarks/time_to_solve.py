@@ -45,7 +45,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default 0,1,2)")
     p.add_argument("--agent", default="pets")
     p.add_argument("--preset", default="thesis")
-    p.add_argument("--steps", type=int, default=3000, help="cap on environment steps (train.num_steps; default 3000)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="cap on environment steps (train.num_steps; default: the preset's, 3,200 for thesis and icem)")
     p.add_argument("--target", type=float, default=200.0, help="episode return that counts as solved (default 200)")
     p.add_argument("--timeout", type=float, default=3600.0, help="seconds per seed before giving up (default 3600)")
     p.add_argument("--poll", type=float, default=0.5, help="seconds between looks at results.csv (default 0.5)")
@@ -61,7 +62,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--mbrl-override", action="append", default=[], metavar="KEY=VALUE",
                    help="hydra override for the mbrl-lib side (repeatable; e.g. for a smoke run)")
     benchlib.add_record_args(p)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.steps is None:
+        from mbexplore.config import load_config
+
+        args.steps = load_config("cartpole", args.agent, preset=args.preset).train.num_steps
+    return args
 
 
 def child_env(threads: int | None) -> dict[str, str]:
