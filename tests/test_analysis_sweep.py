@@ -563,3 +563,16 @@ def test_a_private_ray_instance_is_kept_on_the_loopback_interface_whatever_the_e
     import_ray(private=True)
     assert os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0"
     assert os.environ["RAY_USAGE_STATS_ENABLED"] == "1"
+
+
+def test_ctrl_c_while_a_sweep_is_planned_is_one_line(tmp_path, capsys, monkeypatch):
+    from mbexplore.analysis import sweep
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "plan_sweep", interrupted)
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(out)]) == 130
+    assert capsys.readouterr().err.strip() == "interrupted before any run started"
+    assert not out.exists()

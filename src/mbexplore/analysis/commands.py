@@ -174,6 +174,9 @@ def cmd_sweep(args) -> int:
                                 overrides=overrides, threads=threads, until=args.until, warn=warn)
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
+    except KeyboardInterrupt:  # while Ray starts or the grid is checked: no run has started
+        print("\ninterrupted before any run started", file=sys.stderr)
+        return 130
 
     table = sweep.ProgressTable(jobs)
     where = (f"local, {workers} at a time, {threads} torch thread{'s' if threads != 1 else ''} each"
