@@ -21,7 +21,7 @@ from mbexplore.analysis.evaluate import (
     record_evaluation_rows,
     run_episodes,
 )
-from mbexplore.analysis.runs import CHECKPOINT_UNCERTAINTY_COLUMNS, EVALUATION_COLUMNS, read_csv, write_csv
+from mbexplore.analysis.runs import CHECKPOINT_UNCERTAINTY_COLUMNS, EVALUATION_COLUMNS, AnalysisError, read_csv, write_csv
 from mbexplore.cli import main
 from mbexplore.config import load_run_config
 from mbexplore.runner.build import build_model, seeded_generator
@@ -338,6 +338,20 @@ def test_d_unc_of_a_pets_run_is_one_clear_error(trained_run, tmp_path, capsys):
     assert not data_dir.exists()
 
 
+def test_d_unc_of_a_run_whose_state_is_cut_short_is_one_line(trained_run, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(trained_run, copy)
+    state = copy / "checkpoints" / "state.pt"
+    state.write_bytes(state.read_bytes()[:1000])
+    data_dir = tmp_path / "data"
+    assert main(["uncertainty", str(trained_run), "--d-unc-of", str(copy), "--data-dir", str(data_dir)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"cannot read {state}" in err[0], err
+    assert not data_dir.exists()
+
+
 def test_random_policy_data_is_trials_of_trial_length_steps_with_resets_inside():
     from mbexplore.analysis.uncertainty import collect_random_dataset
 
@@ -474,3 +488,39 @@ def test_a_run_folder_named_like_an_override_is_a_run_folder(checkpointed_run, t
     assert main(["evaluate", str(ablation), "--checkpoint", "999"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no checkpoint at step 999" in err[0], err
+
+
+@pytest.mark.parametrize(("problem", "fragment"), [
+    ("cut_short", "remove it to collect anew"),
+    ("episodes", "was collected by an earlier mbexplore as whole episodes"),
+    ("other_task", "does not hold cartpole transitions (obs (17,), action (1,))"),
+    ("other_trial_length", "was collected with trials of 150 steps, the runs have trial_length 200"),
+    ("other_seed", "was collected with --data-seed 4 (asked: --data-seed 5)"),
+    ("foreign", "lacks action, next_obs, seed, trajectories: not a dataset mbexplore saved"),
+])
+def test_a_saved_uncertainty_dataset_that_does_not_fit_is_one_line_naming_the_fix(tmp_path, problem, fragment):
+    """The D_unc-like random dataset kept in --data-dir is checked against the runs it scores before
+    any model is scored on it."""
+    from mbexplore.analysis.uncertainty import DATASET_COLLECTION, _saved_dataset, _write_npz
+
+    task = get_task("cartpole", 200)
+    path = tmp_path / "cartpole.npz"
+    arrays = {"obs": np.zeros((6, 4), np.float32), "action": np.zeros((6, 1), np.float32),
+              "next_obs": np.zeros((6, 4), np.float32), "collection": np.array(DATASET_COLLECTION),
+              "trial_length": np.array(200), "trajectories": np.array(3), "seed": np.array(4)}
+    assert _saved_dataset(task, "cartpole", path, None, None, 200) is None  # none saved yet
+    _write_npz(path, **arrays)
+    assert len(_saved_dataset(task, "cartpole", path, 3, 4, 200).obs) == 6  # a fitting one is used
+    if problem == "cut_short":
+        path.write_bytes(path.read_bytes()[:50])
+    elif problem == "episodes":
+        _write_npz(path, **{k: v for k, v in arrays.items() if k != "collection"})
+    elif problem == "other_task":
+        _write_npz(path, **{**arrays, "obs": np.zeros((6, 17), np.float32)})
+    elif problem == "foreign":
+        _write_npz(path, obs=arrays["obs"])
+    elif problem == "other_trial_length":
+        _write_npz(path, **{**arrays, "trial_length": np.array(150)})
+    with pytest.raises(AnalysisError) as info:
+        _saved_dataset(task, "cartpole", path, None, 5 if problem == "other_seed" else None, 200)
+    assert fragment in str(info.value) and "\n" not in str(info.value)

@@ -13,6 +13,8 @@ reused by every later call.
 from __future__ import annotations
 
 import io
+import pickle
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,8 +113,11 @@ def _saved_dataset(
         return None
     try:
         data = dict(np.load(path))
-    except (OSError, ValueError, EOFError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # e.g. a copy cut short
         raise AnalysisError(f"cannot read {path} ({err}); remove it to collect anew") from None
+    missing = sorted({"obs", "action", "next_obs", "trajectories", "seed"} - data.keys())
+    if missing:
+        raise AnalysisError(f"{path} lacks {', '.join(missing)}: not a dataset mbexplore saved; remove it to collect anew")
     if "collection" not in data or str(data["collection"]) != DATASET_COLLECTION or "trial_length" not in data:
         raise AnalysisError(
             f"{path} was collected by an earlier mbexplore as whole episodes, not trials of trial_length "
@@ -200,7 +205,11 @@ def d_unc_dataset(source: RunRecord, data_dir: Path) -> UncertaintyDataset:
     state_path = source.directory.state_path
     if not state_path.is_file():
         raise AnalysisError(f"{source.path} has no saved training state ({state_path})")
-    state = torch.load(state_path, map_location="cpu", weights_only=False)
+    try:
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:  # e.g. a copy cut short
+        detail = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise AnalysisError(f"cannot read {state_path}: {detail}") from None
     d_unc = (state.get("exploration") or {}).get("d_unc")
     if d_unc is None:
         if source.agent in ("explore-random", "explore-policy"):
