@@ -132,3 +132,26 @@ def test_num_elites_and_initial_variance():
     assert _cem(population_size=10, elite_ratio=0.0).num_elites == 1
     var = _cem(lb=(-1.0, 0.0), ub=(1.0, 4.0)).initial_variance(3)
     torch.testing.assert_close(var, torch.tensor([[0.25, 1.0]] * 3))
+
+
+def test_truncated_standard_normal_is_the_truncated_distribution_from_a_fixed_number_of_draws():
+    """The GPU's sampler (inverse CDF, no rejection rounds) stays in [-2, 2], has the truncated
+    normal's mean, std and tail mass, repeats for the same generator state, and draws exactly one
+    uniform per sample whatever the values."""
+    from scipy import stats
+
+    from mbexplore.planning.cem import TRUNCATION, truncated_standard_normal
+
+    x = truncated_standard_normal((400_000,), _gen(3), torch.device("cpu"), torch.float32)
+    assert x.dtype == torch.float32 and x.abs().max() <= TRUNCATION
+    reference = stats.truncnorm(-TRUNCATION, TRUNCATION)
+    assert abs(x.mean().item()) < 0.005
+    assert abs(x.std().item() - reference.std()) < 0.003
+    assert abs((x.abs() > 1.5).float().mean().item() - 2 * reference.sf(1.5)) < 0.002
+    assert torch.equal(x, truncated_standard_normal((400_000,), _gen(3), torch.device("cpu"), torch.float32))
+    generator = _gen(4)
+    truncated_standard_normal((1000,), generator, torch.device("cpu"), torch.float32)
+    after_one_draw_each = torch.rand(3, generator=generator)
+    generator = _gen(4)
+    torch.empty(1000).uniform_(generator=generator)
+    assert torch.equal(after_one_draw_each, torch.rand(3, generator=generator))

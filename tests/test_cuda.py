@@ -75,3 +75,31 @@ def test_tiny_cartpole_run_on_cuda(cli, tmp_path, precision):
     assert result.returncode == 0, result.stderr
     with open(out / "results.csv") as f:
         assert len(list(csv.DictReader(f))) > 0
+
+
+@cuda
+@pytest.mark.parametrize("optimizer", ["cem", "icem"])
+@pytest.mark.parametrize("agent", ["pets", "explore-random"])
+def test_a_planned_step_on_cuda_synchronizes_only_for_its_action(optimizer, agent):
+    """No host-device synchronization inside the planning loop: with torch's sync debug mode set to
+    raise, planning a step (CEM or iCEM, with or without the disagreement) runs through; only the
+    action's copy to the host, after it, synchronizes."""
+    from mbexplore.exploration import ExplorationObjective
+
+    config = load_config("cartpole", agent, preset="tiny", overrides=[f"planner.optimizer={optimizer}"])
+    task = get_task("cartpole", 200)
+    device = torch.device("cuda")
+    model = build_model(config, task, device, torch.Generator().manual_seed(0))
+    objective = ExplorationObjective(epsilon=0.5) if agent != "pets" else None
+    agent_ = build_mpc_agent(config, task, model, np.array([-1.0]), np.array([1.0]),
+                             torch.Generator(device=device).manual_seed(0), step_objective=objective)
+    obs = torch.zeros(4, device=device)
+    agent_.plan_actions(obs.cpu().numpy())  # warm-up: cuBLAS / cuFFT plans, the workspace
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        plan = agent_.optimizer.optimize(lambda population: agent_.sampler.evaluate(obs, population), agent_.plan,
+                                         agent_.sampler.generator)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert plan.shape == (15, 1) and torch.isfinite(plan).all()

@@ -100,6 +100,25 @@ def test_random_model_dealing_is_balanced_when_divisible():
         assert torch.all(_counts(model, members) == 4)
 
 
+@pytest.mark.parametrize(("n", "members"), [(7, 5), (23, 5), (10, 3), (20, 5)])
+def test_a_padded_dealing_puts_the_particles_and_the_padding_where_a_mask_would(n, members):
+    """The dealing fills its slots by a stable sort of the padding flags (no boolean mask, whose
+    size is data: a host synchronization on a GPU); the result is the masked assignment's."""
+    model = _model(ensemble_size=members)
+    group = math.ceil(n / members)
+    padded = group * members
+    dealing = model.draw_assignment(n, _gen(5))
+    perm = torch.randperm(n, generator=_gen(5))
+    if padded == n:
+        assert torch.equal(dealing, perm)
+        return
+    is_pad = torch.zeros(padded, dtype=torch.bool)
+    is_pad[torch.arange(members - (padded - n), members) * group + group - 1] = True
+    expected = torch.empty(padded, dtype=perm.dtype)
+    expected[~is_pad], expected[is_pad] = perm, torch.arange(n, padded)
+    assert torch.equal(dealing, expected)
+
+
 def test_random_model_dealing_with_padding_covers_every_particle():
     """N=7, E=5: the padded dealing is a permutation of ceil(N/E)*E slots, every particle gets one
     member and no member gets more than ceil(N/E) particles."""

@@ -225,9 +225,12 @@ class DynamicsModel(nn.Module):
             return perm
         is_pad = torch.zeros(padded, dtype=torch.bool, device=perm.device)
         is_pad[torch.arange(n_members - (padded - num_particles), n_members, device=perm.device) * group + group - 1] = True
+        # The slots in order, the particles' first, then the padding's (a stable sort, not a boolean
+        # mask: a mask's size is data, which on a GPU is a host synchronization).
+        slots = torch.argsort(is_pad.to(torch.uint8), stable=True)
         dealing = torch.empty(padded, dtype=perm.dtype, device=perm.device)
-        dealing[~is_pad] = perm
-        dealing[is_pad] = torch.arange(num_particles, padded, device=perm.device)
+        dealing.index_copy_(0, slots[:num_particles], perm)
+        dealing.index_copy_(0, slots[num_particles:], torch.arange(num_particles, padded, device=perm.device))
         return dealing
 
     def member_of_particle(self, assignment: torch.Tensor, num_particles: int) -> torch.Tensor:

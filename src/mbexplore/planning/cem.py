@@ -14,6 +14,25 @@ import torch
 Objective = Callable[[torch.Tensor], torch.Tensor]
 """``objective(population (P, H, A)) -> values (P,)``, higher is better."""
 
+TRUNCATION = 2.0
+"""CEM's truncated-normal samples lie within this many standard deviations of the mean (PETS, mbrl-lib)."""
+
+
+def truncated_standard_normal(
+    shape: tuple[int, ...], generator: torch.Generator, device: torch.device, dtype: torch.dtype
+) -> torch.Tensor:
+    """Standard normal samples truncated to ``[-TRUNCATION, TRUNCATION]``, exactly, from one uniform each.
+
+    Inverse-CDF sampling: ``u`` uniform on ``[Phi(-c), Phi(c)]``, ``x = sqrt(2) erfinv(2u - 1)``:
+    a fixed number of draws, so no host synchronization (torch's ``trunc_normal_``
+    rejects and redraws until no sample is out of bounds, and asking "any left?" is
+    a synchronization per round on a GPU).
+    """
+    tail = 0.5 * math.erfc(TRUNCATION / math.sqrt(2.0))  # Phi(-c)
+    u = torch.empty(shape, device=device, dtype=torch.float32).uniform_(tail, 1.0 - tail, generator=generator)
+    # Clamped against rounding at the ends of the interval.
+    return (torch.erfinv(2.0 * u - 1.0) * math.sqrt(2.0)).clamp_(-TRUNCATION, TRUNCATION).to(dtype)
+
 
 class CEMOptimizer:
     """CEM with momentum, as the thesis ran it (mbrl-lib's ``CEMOptimizer``).
@@ -60,8 +79,13 @@ class CEMOptimizer:
         # Shrink the variance so mu +- 2 std stays inside the bounds, then truncate at 2 std.
         room = torch.minimum(mu - self.lower_bound, self.upper_bound - mu)
         constrained_var = torch.minimum((room / 2) ** 2, var)
-        noise = torch.empty(shape, device=mu.device, dtype=mu.dtype)
-        torch.nn.init.trunc_normal_(noise, mean=0.0, std=1.0, a=-2.0, b=2.0, generator=generator)
+        if mu.device.type == "cpu":
+            # torch's rejection sampler: the random stream every recorded CPU result and the
+            # learning tests ran with (the inverse-CDF draw is the same distribution, another stream).
+            noise = torch.empty(shape, device=mu.device, dtype=mu.dtype)
+            torch.nn.init.trunc_normal_(noise, mean=0.0, std=1.0, a=-TRUNCATION, b=TRUNCATION, generator=generator)
+        else:  # on a GPU, without the rejection rounds' synchronizations
+            noise = truncated_standard_normal(shape, generator, mu.device, mu.dtype)
         return noise * constrained_var.sqrt() + mu
 
     def optimize(self, objective: Objective, initial_mean: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -72,7 +96,7 @@ class CEMOptimizer:
         """
         mu = initial_mean.clone()
         var = self.initial_variance(mu.shape[0]).to(mu)
-        best_value = torch.tensor(-math.inf, device=mu.device)
+        best_value = torch.full((), -math.inf, device=mu.device)  # no host-to-device copy
         best = mu.clone()
         for _ in range(self.num_iterations):
             population = self._sample(mu, var, generator)

@@ -103,7 +103,7 @@ class ICEMOptimizer(CEMOptimizer):
     def optimize(self, objective: Objective, initial_mean: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         mu = initial_mean.clone()
         var = self.initial_variance(mu.shape[0]).to(mu)
-        best_value = torch.tensor(-math.inf, device=mu.device)
+        best_value = torch.full((), -math.inf, device=mu.device)  # no host-to-device copy
         best = mu.clone()
         carried = None
         if self.kept_elites is not None and self.num_kept > 0:
