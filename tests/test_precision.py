@@ -130,6 +130,27 @@ def test_reduced_precision_on_a_cpu_that_emulates_it_is_warned_about(monkeypatch
                          "tens of times slower than fp32; use planner.precision=fp32 here"] if warned else [])
 
 
+@pytest.mark.parametrize(("native", "warned"), [(False, True), (True, False)])
+def test_bf16_on_a_gpu_without_native_bf16_is_warned_about(monkeypatch, native, warned):
+    """A GPU before compute capability 8.0 (V100, T4) has no bf16 matmul: said once, fp16 suggested."""
+    import warnings
+
+    from mbexplore.runner import build
+
+    monkeypatch.setattr(build, "_PRECISIONS_WARNED_ABOUT", set())
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: native)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Tesla V100-SXM2-16GB")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(2):
+            build.warn_if_precision_is_slow("bf16", torch.device("cuda"))
+        build.warn_if_precision_is_slow("fp16", torch.device("cuda"))  # fp16: tensor cores since Volta
+    messages = [str(w.message) for w in caught if issubclass(w.category, build.SlowPrecisionWarning)]
+    assert messages == (["planner.precision=bf16 on this GPU (Tesla V100-SXM2-16GB) has no native bf16 matmul (it "
+                         "needs compute capability 8.0 or newer); use planner.precision=fp16 or fp32 here"]
+                        if warned else [])
+
+
 def test_the_cli_prints_the_precision_warning_as_one_line(monkeypatch, tmp_path, capsys):
     from mbexplore.cli import main
     from mbexplore.runner import build

@@ -50,7 +50,15 @@ _PRECISIONS_WARNED_ABOUT: set[str] = set()
 def warn_if_precision_is_slow(precision: str, device: torch.device) -> None:
     """A :class:`SlowPrecisionWarning` when ``planner.precision`` would be emulated on this CPU
     (once per process and precision: a run builds several planners)."""
-    if precision in _PRECISIONS_WARNED_ABOUT or precision == "fp32" or device.type != "cpu":
+    if precision in _PRECISIONS_WARNED_ABOUT or precision == "fp32":
+        return
+    if device.type == "cuda" and precision == "bf16" and not torch.cuda.is_bf16_supported(including_emulation=False):
+        _PRECISIONS_WARNED_ABOUT.add(precision)
+        warnings.warn(SlowPrecisionWarning(
+            f"planner.precision=bf16 on this GPU ({torch.cuda.get_device_name(device)}) has no native bf16 matmul "
+            "(it needs compute capability 8.0 or newer); use planner.precision=fp16 or fp32 here"), stacklevel=3)
+        return
+    if device.type != "cpu":
         return
     if cpu_has_native_matmul(precision) is False:
         _PRECISIONS_WARNED_ABOUT.add(precision)
