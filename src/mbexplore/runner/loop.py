@@ -432,7 +432,7 @@ class TrainingRun:
         """What ``model_<step>.pt`` holds: enough to plan with the model later."""
         return {
             "version": CHECKPOINT_VERSION,
-            "device_type": self.device.type,  # the random streams below are this device's
+            "device_type": self.device.type,  # the device it was trained on
             "env_step": self.env_step,
             "task": self.config.task,
             "agent": self.config.agent,
