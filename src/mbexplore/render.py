@@ -17,7 +17,6 @@ or the task has no renderer, it says so in one line (exit status 2).
 from __future__ import annotations
 
 import os
-import pickle
 import secrets
 import subprocess
 import sys
@@ -132,10 +131,10 @@ def make_video(
     seed: int = 0,
 ) -> tuple[Path, list[float]]:
     """Render ``episodes`` planned episodes of a run's checkpoint to ``out``; returns (path, returns)."""
-    import torch
-
+    from mbexplore.analysis.evaluate import load_checkpoint_model
+    from mbexplore.analysis.runs import AnalysisError
     from mbexplore.config import ConfigError, load_run_config
-    from mbexplore.runner.build import build_model, build_mpc_agent, resolve_device, seeded_generator
+    from mbexplore.runner.build import build_mpc_agent, resolve_device, seeded_generator
     from mbexplore.tasks import get_task
 
     run_dir = Path(run_dir)
@@ -167,18 +166,13 @@ def make_video(
             raise VideoError(f"task {config.task} has no renderer (videos are made for the MuJoCo tasks)")
         try:
             device = resolve_device("auto")
-            streams = np.random.SeedSequence(seed).spawn(2)
-            model = build_model(config, task, device, seeded_generator(streams[0], torch.device("cpu")))
-            saved = torch.load(checkpoint_path, map_location=device, weights_only=True)
-            model.load_state_dict(saved["model"])
-        except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError) as err:
-            # A truncated or foreign file, or one of a model with other settings than the run's config.
-            first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
-            raise VideoError(f"cannot load the model checkpoint {checkpoint_path}: {first_line}") from None
-        model.eval()
+            model = load_checkpoint_model(config, task, checkpoint_path, device)  # as `mbexplore evaluate` loads it
+        except (AnalysisError, RuntimeError) as err:  # a broken checkpoint; a device torch cannot use
+            raise VideoError(str(err)) from None
         low = np.asarray(env.action_space.low, dtype=np.float32)
         high = np.asarray(env.action_space.high, dtype=np.float32)
-        agent = build_mpc_agent(config, task, model, low, high, seeded_generator(streams[1], device))
+        planner_seed = np.random.SeedSequence(seed).spawn(2)[1]  # the planner's stream as before
+        agent = build_mpc_agent(config, task, model, low, high, seeded_generator(planner_seed, device))
         select_gl_backend()
         env.unwrapped.render_mode = "rgb_array"
         out_path = Path(out) if out else run_dir / "videos" / f"model_{step:08d}{'_' + variant if variant else ''}.mp4"

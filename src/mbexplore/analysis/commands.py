@@ -202,7 +202,6 @@ def cmd_sweep(args) -> int:
 def cmd_plot(args) -> int:
     """The chapter-5 figure set of a run root, as PNG and PDF."""
     from mbexplore.analysis.plots import make_figures
-    from mbexplore.analysis.reference import ThesisReferenceError
     from mbexplore.analysis.runs import discover_runs
 
     try:
@@ -216,9 +215,9 @@ def cmd_plot(args) -> int:
     except (AnalysisError, ConfigError) as err:
         return _fail(str(err))
     try:
-        figures = make_figures(runs, args.x, reference, smoothing=args.smooth)
-    except ThesisReferenceError as err:
-        return _fail(f"{err} (--no-reference plots without it)")
+        figures = make_figures(runs, args.x, reference, smoothing=args.smooth)  # reads the reference files
+    except AnalysisError as err:
+        return _fail(str(err))
     if not figures:
         return _fail(f"the runs under {args.root} have no data to plot yet (no finished episode)")
     try:
@@ -295,7 +294,6 @@ def _report_command(args) -> str:
 
 def cmd_report(args) -> int:
     """One self-contained HTML report: figures, tables at the thesis's marks, configs."""
-    from mbexplore.analysis.reference import ThesisReferenceError
     from mbexplore.analysis.report import build_report, write_report
     from mbexplore.analysis.runs import discover_runs
 
@@ -313,8 +311,8 @@ def cmd_report(args) -> int:
     try:
         report = build_report(runs, root=Path(args.root), command=command, x_axis=args.x, reference=reference,
                               smoothing=args.smooth)
-    except ThesisReferenceError as err:
-        return _fail(f"{err} (--no-reference reports without it)")
+    except AnalysisError as err:  # a thesis reference file that cannot be read
+        return _fail(str(err))
     try:
         write_report(report, out)
     except OSError as err:

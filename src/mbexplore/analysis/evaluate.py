@@ -32,7 +32,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mbexplore.analysis.runs import DEFAULT_VARIANT, EVALUATION_COLUMNS, AnalysisError, RunRecord, read_csv, write_csv
+from mbexplore.analysis.runs import (
+    DEFAULT_VARIANT,
+    EVALUATION_COLUMNS,
+    AnalysisError,
+    RunRecord,
+    first_line,
+    read_csv,
+    write_csv,
+)
 from mbexplore.config import ConfigError, ExperimentConfig, parse_overrides, validate
 from mbexplore.models import DynamicsModel
 from mbexplore.runner.build import build_model, build_mpc_agent, resolve_device, seeded_generator
@@ -145,8 +153,7 @@ def load_checkpoint_model(config: ExperimentConfig, task: Task, path: Path, devi
         model.load_state_dict(checkpoint["model"])  # also refreshes the planning copy
     except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError) as err:
         # A truncated or foreign file, or one of a model with other settings than the run's config.
-        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise AnalysisError(f"cannot load the model checkpoint {path}: {first_line}") from None
+        raise AnalysisError(f"cannot load the model checkpoint {path}: {first_line(err)}") from None
     model.eval()
     return model
 

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mbexplore.analysis.runs import AnalysisError, first_line
+
 REFERENCE_ENV_VAR = "MBEXPLORE_REFERENCE_DIR"
 
 THESIS_TASK_NAMES = {
@@ -102,19 +104,16 @@ def find_reference_dir(option: str | Path | None = None) -> Path:
     return packaged_reference_dir()
 
 
-class ThesisReferenceError(ValueError):
-    """A thesis reference file that cannot be read (one line for the user)."""
-
-
 @contextmanager
 def _reading(path: Path):
     """Turn what a broken reference file raises (a git-lfs pointer, a cut-short copy, a column
-    missing) into one :class:`ThesisReferenceError` line naming the file."""
+    missing) into one :class:`~mbexplore.analysis.runs.AnalysisError` line naming the file."""
     try:
         yield
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
-        detail = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise ThesisReferenceError(f"cannot read the thesis reference file {path}: {detail}") from None
+        raise AnalysisError(
+            f"cannot read the thesis reference file {path}: {first_line(err)} (--no-reference goes without it)"
+        ) from None
 
 
 @dataclass

@@ -31,6 +31,12 @@ DEFAULT_VARIANT = "default"
 UNCERTAINTY_DATA_DIRNAME = "_uncertainty_data"
 
 
+def first_line(err: BaseException) -> str:
+    """An exception's message cut to its first line (its type's name when it has none), for the
+    one-line errors of the analysis commands."""
+    return (str(err).strip().splitlines() or [type(err).__name__])[0]
+
+
 class AnalysisError(ValueError):
     """Bad input to an analysis command, stated in one line for the user."""
 

@@ -28,6 +28,7 @@ from mbexplore.analysis.runs import (
     UNCERTAINTY_DATA_DIRNAME,
     AnalysisError,
     RunRecord,
+    first_line,
     run_root_of,
     write_csv,
 )
@@ -208,8 +209,7 @@ def d_unc_dataset(source: RunRecord, data_dir: Path) -> UncertaintyDataset:
     try:
         state = torch.load(state_path, map_location="cpu", weights_only=False)
     except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:  # e.g. a copy cut short
-        detail = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise AnalysisError(f"cannot read {state_path}: {detail}") from None
+        raise AnalysisError(f"cannot read {state_path}: {first_line(err)}") from None
     d_unc = (state.get("exploration") or {}).get("d_unc")
     if d_unc is None:
         if source.agent in ("explore-random", "explore-policy"):

@@ -78,7 +78,7 @@ class CEMOptimizer:
             return torch.clamp(mu + noise * var.sqrt(), self.lower_bound, self.upper_bound)
         # Shrink the variance so mu +- 2 std stays inside the bounds, then truncate at 2 std.
         room = torch.minimum(mu - self.lower_bound, self.upper_bound - mu)
-        constrained_var = torch.minimum((room / 2) ** 2, var)
+        constrained_var = torch.minimum((room / TRUNCATION) ** 2, var)
         if mu.device.type == "cpu":
             # torch's rejection sampler: the random stream every recorded CPU result and the
             # learning tests ran with (the inverse-CDF draw is the same distribution, another stream).

@@ -36,7 +36,7 @@ def start_run(
     if directory.path.exists() and not directory.path.is_dir():
         raise RunDirectoryError(f"{directory.path} is a file, not a directory; choose another --out")
     status = directory.status()["status"]
-    is_run = status in ("running", "finished") or directory.config_path.is_file()
+    is_run = directory.holds_run()
     if not is_run and directory.holds_other_files():
         # --overwrite deletes a run directory, never a folder of other files.
         raise RunDirectoryError(f"{directory.path} holds files that are not a run; choose another --out")
@@ -77,7 +77,7 @@ def _claim_run_directory(directory: RunDirectory, overwrite: bool) -> RunLock:
     directory.path.mkdir(parents=True, exist_ok=True)
     lock = directory.lock()  # RunDirectoryInUse while another process trains or starts a run here
     try:
-        is_run = directory.config_path.is_file() or directory.status()["status"] in ("running", "finished")
+        is_run = directory.holds_run()  # again, under the lock
         if is_run and not overwrite:
             raise RunDirectoryError(
                 f"{directory.path} was made a run by another process meanwhile; use --overwrite to replace it, "

@@ -389,6 +389,10 @@ class RunDirectory:
     def is_finished(self) -> bool:
         return self.status().get("status") == "finished"
 
+    def holds_run(self) -> bool:
+        """Whether a run was started here: a ``config.yaml``, or a status of one running or finished."""
+        return self.config_path.is_file() or self.status()["status"] in ("running", "finished")
+
     def remove_write_temporaries(self) -> list[Path]:
         """Delete every ``.<file>.<hex>.tmp`` in the folder itself (a start killed while writing its
         first files), for a new run's holder of the lock. Returns the paths removed."""
