@@ -69,7 +69,11 @@ def child(args) -> int:
     keep_freed_memory()
     torch.set_num_threads(args.threads)
     task_name, agent, precision = args.child
-    task = planning_speed.available_tasks([task_name], "thesis")[0][0]
+    tasks, skipped = planning_speed.available_tasks([task_name], "thesis")
+    if not tasks:
+        print(f"{task_name}: {skipped.get(task_name, 'not available')}", file=sys.stderr)
+        return 3
+    task = tasks[0]
     data = planning_speed.random_transitions(task, 500, 0)
     settings = types.SimpleNamespace(device="cpu", seed=0, preset="thesis", override=[], epsilon=0.5)
     case = planning_speed.build_planning_case(task, agent, precision, data, settings)
@@ -78,20 +82,44 @@ def child(args) -> int:
     return 0
 
 
+def run_child(args, case: tuple[str, str, str], side: str) -> list[float]:
+    """One measuring process on tree ``side``; its step times. Stops the script, with the child's
+    own error, if it fails or imported mbexplore from somewhere other than that tree."""
+    tree = Path(getattr(args, side)).resolve()
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    cmd = [sys.executable, __file__, "--child", *case, "--steps", str(args.steps), "--threads", str(args.threads)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    what = f"{':'.join(case)} on --{side} {tree}"
+    if proc.returncode != 0:
+        raise SystemExit(f"ab_planning: the child for {what} failed (exit {proc.returncode}):\n"
+                         f"{proc.stderr[-3000:]}")
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    if not Path(report["mbexplore"]).resolve().is_relative_to(tree):
+        raise SystemExit(f"ab_planning: the child for {what} imported mbexplore from {report['mbexplore']} "
+                         "(an installed copy ahead of PYTHONPATH?), not from that tree")
+    return report["seconds"]
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.child is not None:
         return child(args)
     cases = [tuple(c.split(":")) for c in args.cases.split(",")]
+    sys.path.insert(0, str(BENCH_DIR))
+    import planning_speed
+
+    _, skipped = planning_speed.available_tasks(sorted({case[0] for case in cases}), "thesis")
+    for name, why in skipped.items():
+        print(f"skipping the {name} cases: {why}", file=sys.stderr)
+    cases = [case for case in cases if case[0] not in skipped]
+    if not cases:
+        print("ab_planning: no case to measure", file=sys.stderr)
+        return 1
     times: dict[tuple, list[float]] = {(case, side): [] for case in cases for side in "ab"}
     for round_ in range(args.rounds):
         for case in cases:
             for side in "ab":
-                env = dict(os.environ, PYTHONPATH=str(Path(getattr(args, side)).resolve()))
-                cmd = [sys.executable, __file__, "--child", *case, "--steps", str(args.steps),
-                       "--threads", str(args.threads)]
-                out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
-                times[(case, side)] += json.loads(out.strip().splitlines()[-1])["seconds"]
+                times[(case, side)] += run_child(args, case, side)
         print(f"round {round_ + 1}/{args.rounds} done", file=sys.stderr)
     print(f"A = {args.a}, B = {args.b}; {args.rounds} rounds x {args.steps} steps per side, {args.threads} threads\n")
     print("| case | A median ms | B median ms | A / B |")

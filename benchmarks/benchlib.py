@@ -6,18 +6,23 @@ name (Python puts a script's own folder first on ``sys.path``).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import os
 import platform
 import shlex
+import signal
 import statistics
+import subprocess
 import sys
 from pathlib import Path
 
 BENCH_DIR = Path(__file__).resolve().parent
 RESULTS_MD = BENCH_DIR / "RESULTS.md"
 MBRL_VENV_DEFAULT = "/tmp/mbrl-venv"
+MBRL_SETUP = BENCH_DIR / "mbrl_lib" / "setup_venv.sh"
+MBRL_READY_MARKER = ".mbexplore-bench-ready"  # setup_venv.sh writes it once its smoke import has passed
 
 CPU_FLAGS_OF_INTEREST = ("avx512f", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8", "avx512_fp16")
 
@@ -39,8 +44,12 @@ def cpu_info() -> dict:
     return {"cpu_model": model, "flags": {f: f in flags for f in CPU_FLAGS_OF_INTEREST}}
 
 
-def machine_info() -> dict:
-    """What RESULTS.md records about where a number was measured."""
+def machine_info(device: str | None = None) -> dict:
+    """What RESULTS.md records about where a number was measured.
+
+    ``device``: where the measured code ran (a resolved name such as ``cpu`` or
+    ``cuda:0``), so that a GPU that is present but unused is said to be unused.
+    """
     import torch
 
     info = cpu_info()
@@ -52,6 +61,8 @@ def machine_info() -> dict:
         platform=platform.platform(),
         mkldnn_bf16=_mkldnn_bf16_supported(),
     )
+    if device is not None:
+        info["device"] = str(device)
     try:
         info["loadavg_1m_5m_15m"] = [round(x, 2) for x in os.getloadavg()]
     except OSError:
@@ -84,7 +95,9 @@ def machine_lines(info: dict) -> list[str]:
             "(other processes on the machine; a load near or above the core count makes the numbers noisy)"
         )
     if "cuda_device" in info:
-        lines.append(f"- GPU: {info['cuda_device']} (CUDA {info['cuda_version']})")
+        used = str(info.get("device", "")).startswith("cuda")
+        lines.append(f"- GPU: {info['cuda_device']} (CUDA {info['cuda_version']})"
+                     + ("" if used else f"; not used: the measured code ran on {info.get('device', 'the CPU')}"))
     return lines
 
 
@@ -127,9 +140,94 @@ def markdown_table(header: list[str], rows: list[list]) -> str:
 
 
 def write_json(path: str | None, data: dict) -> None:
+    """Write ``data`` to ``path`` (if given) whole or not at all: a temporary file renamed into place."""
     if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(data, indent=2) + "\n")
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.partial")
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp, target)
+
+
+def add_mbrl_venv_args(parser) -> None:
+    parser.add_argument("--mbrl-python", default=None,
+                        help="python of the mbrl-lib venv (default $MBRL_VENV/bin/python, else "
+                             f"{MBRL_VENV_DEFAULT}/bin/python, created by {MBRL_SETUP.name} if missing)")
+    parser.add_argument("--no-install", action="store_true",
+                        help="fail instead of creating a missing mbrl-lib venv")
+
+
+def mbrl_venv_python(args) -> Path:
+    """The mbrl-lib side's interpreter; its throwaway virtualenv is created first when missing.
+
+    mbrl-lib 0.2.0 lives in a virtualenv of its own (``mbrl_lib/setup_venv.sh``),
+    never in mbexplore's. A venv counts as ready once that script has written
+    :data:`MBRL_READY_MARKER` after its smoke import, so one cut short half-way
+    is set up again rather than failing later inside the benchmark. An
+    interpreter given with ``--mbrl-python`` is the user's own and used as it is.
+    """
+    if args.mbrl_python:
+        python = Path(args.mbrl_python)
+        if not python.exists():
+            raise SystemExit(f"--mbrl-python {python}: no such interpreter")
+        return python
+    venv = Path(os.environ.get("MBRL_VENV", MBRL_VENV_DEFAULT))
+    python = venv / "bin" / "python"
+    if (venv / MBRL_READY_MARKER).exists() and python.exists():
+        return python
+    if args.no_install:
+        raise SystemExit(f"no ready mbrl-lib venv at {venv} (--no-install given); create it with: "
+                         f"MBRL_VENV={venv} bash {MBRL_SETUP}")
+    print(f"creating the mbrl-lib 0.2.0 virtualenv at {venv} ({MBRL_SETUP.name}; once, a few minutes)",
+          file=sys.stderr)
+    done = subprocess.run(["bash", str(MBRL_SETUP)], env={**os.environ, "MBRL_VENV": str(venv)})
+    if done.returncode != 0 or not (venv / MBRL_READY_MARKER).exists():
+        raise SystemExit(f"creating the mbrl-lib venv at {venv} failed (exit {done.returncode}); "
+                         f"its output is above; retry with: MBRL_VENV={venv} bash {MBRL_SETUP}")
+    return python
+
+
+@contextlib.contextmanager
+def signals_as_interrupt():
+    """Within: SIGTERM and SIGHUP end the script as Ctrl-C does (a KeyboardInterrupt).
+
+    Python's default for both is to die on the spot, so the ``finally`` blocks
+    that stop a benchmark's child processes never ran: a ``kill`` of the
+    script, or a lost terminal, left the runs it had started training on,
+    unsupervised. Children started with :func:`start_child` sit in sessions of
+    their own, so a terminal's Ctrl-C or hang-up reaches the script alone,
+    which then stops each child exactly once (:func:`stop_child`).
+    """
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def start_child(cmd: list[str], **popen_kwargs) -> subprocess.Popen:
+    """A child process in a session of its own: only this script signals it (see :func:`signals_as_interrupt`)."""
+    return subprocess.Popen(cmd, start_new_session=True, **popen_kwargs)
+
+
+def stop_child(proc: subprocess.Popen, first_signal: int = signal.SIGINT, grace_s: float = 20.0) -> None:
+    """Ask ``proc`` to stop with ``first_signal``; kill it after ``grace_s`` s, or at once on a second interrupt."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(first_signal)
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    except KeyboardInterrupt:  # interrupted again while waiting: do not leave it behind
+        proc.kill()
+        proc.wait()
+        raise
 
 
 def append_results(title: str, info: dict, body: str, smoke: bool, notes: list[str] = (),

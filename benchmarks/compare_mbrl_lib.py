@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -71,8 +70,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--device", default="cpu")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, applied to both sides (repeatable)")
-    p.add_argument("--mbrl-python", default=None,
-                   help="python of the mbrl-lib venv (default $MBRL_VENV/bin/python, else /tmp/mbrl-venv/bin/python)")
+    benchlib.add_mbrl_venv_args(p)
     p.add_argument("--timeout", type=float, default=1800, help="seconds allowed for one plan_step.py run")
     benchlib.add_record_args(p)
     return p.parse_args(argv)
@@ -92,6 +90,12 @@ def plan_step_flags(cfg: ExperimentConfig) -> list[str]:
         problems.append("log-variance bounds differ from mbrl-lib's fixed -10 / 0.5")
     if p.clipped_normal or not p.return_mean_elites:
         problems.append("plan_step.py uses clipped_normal=false, return_mean_elites=true")
+    if d.propagation == "expectation":
+        # Ours averages the members' means and samples nothing; mbrl-lib averages, then samples.
+        problems.append("dynamics.propagation=expectation (computed differently on the mbrl-lib side)")
+    elif (p.population_size * p.num_particles) % d.ensemble_size:
+        problems.append(f"population_size x num_particles = {p.population_size * p.num_particles} is not a "
+                        f"multiple of ensemble_size {d.ensemble_size} (mbrl-lib's {d.propagation} needs it)")
     if problems:
         raise ConfigError("cannot mirror this config on the mbrl-lib side: " + "; ".join(problems))
     return [
@@ -101,12 +105,6 @@ def plan_step_flags(cfg: ExperimentConfig) -> list[str]:
         "--ensemble-size", str(d.ensemble_size), "--hidden-size", str(d.hidden_size),
         "--num-layers", str(d.num_hidden_layers), "--propagation", d.propagation,
     ]
-
-
-def mbrl_python(args) -> Path:
-    if args.mbrl_python:
-        return Path(args.mbrl_python)
-    return Path(os.environ.get("MBRL_VENV", benchlib.MBRL_VENV_DEFAULT)) / "bin" / "python"
 
 
 def run_theirs(python: Path, flags: list[str], args, round_index: int) -> dict:
@@ -210,10 +208,10 @@ def compare_task(task: Task, args, python: Path, ps_args: argparse.Namespace) ->
 def main(argv=None) -> int:
     args = parse_args(argv)
     ps.apply_process_settings(args)
-    python = mbrl_python(args)
-    if not python.exists():
-        print(f"compare_mbrl_lib: no mbrl-lib venv at {python}; run: bash benchmarks/mbrl_lib/setup_venv.sh",
-              file=sys.stderr)
+    try:  # resolved once: plan_step.py, on the mbrl-lib side, knows no "auto"
+        args.device = str(ps.resolve_device(args.device))
+    except (RuntimeError, ValueError) as err:
+        print(f"compare_mbrl_lib: --device: {err}", file=sys.stderr)
         return 2
     names = [t for t in args.tasks.split(",") if t]
     unknown = [t for t in names if t not in TASK_TITLES]
@@ -225,10 +223,13 @@ def main(argv=None) -> int:
     if not tasks:
         print("compare_mbrl_lib: no task to measure", file=sys.stderr)
         return 1
-    info = benchlib.machine_info()
     # planning_speed's case builder reads these fields.
     ps_args = argparse.Namespace(preset=args.preset, device=args.device, seed=args.seed, override=args.override,
                                  epsilon=args.epsilon)
+    for task in tasks:  # every task mirrorable before anything is installed or timed
+        plan_step_flags(ps.case_config(task.name, "pets", "fp32", ps_args))
+    python = benchlib.mbrl_venv_python(args)
+    info = benchlib.machine_info(device=args.device)
     bodies, reports = [], []
     for task in tasks:
         body, report = compare_task(task, args, python, ps_args)

@@ -384,10 +384,12 @@ def flops_cases(task: Task, args) -> tuple[list[dict], list[dict], list[dict]]:
             rows = members * rows_per_member
             subset = None if members == d.ensemble_size else torch.arange(members, device=device)
             x = torch.randn(members, rows_per_member, in_size, generator=gen).to(device=device, dtype=dtype)
-            # The forward as the planner calls it: PETS's grouped members
-            # (DynamicsModel._plan_forward), exploration's all-member forward in
-            # its cache-sized row chunks (predict_all_members); both with the
-            # planning workspace, input normalization and the log-variance clamp.
+            # The forward as the planner calls it: PETS's grouped members on
+            # inputs already normalized (DynamicsModel._plan_forward; the
+            # normalization is part of the rollout step, outside it),
+            # exploration's all-member forward in its cache-sized row chunks
+            # (predict_all_members, normalization included); both with the
+            # planning workspace and the log-variance clamp.
             if shape == "pets":
                 xp = x.float()
                 planning_forward = lambda: model._plan_forward(xp, subset)  # noqa: E731
@@ -494,12 +496,20 @@ def fused_layer_case(task_name: str, precision: str, members: int, rows_per_memb
             "fused_s": t_fused, "max_abs_diff": max_diff}
 
 
-def compile_case(task_name, precision, ensemble, x, reps, device, eager_s) -> dict:
-    """torch.compile of the planning forward: compile time, then speed against eager."""
+def compile_case(task_name, precision, ensemble, x, reps, device, planner_s) -> dict:
+    """torch.compile of the ensemble forward: compile time, then speed against the same module eager.
+
+    ``ensemble`` is the plain :class:`GaussianEnsemble` in the planning dtype;
+    the speed-up is against that module run eagerly (measured here), not
+    against the planner's forward (``planner_s``, reported beside it), which in
+    bf16 / fp16 is the folded-bias copy and so another implementation.
+    """
     import torch._dynamo
 
     torch._dynamo.reset()
-    result = {"task": task_name, "precision": precision, "rows": x.shape[0] * x.shape[1], "eager_s": eager_s}
+    result = {"task": task_name, "precision": precision, "rows": x.shape[0] * x.shape[1], "planner_s": planner_s}
+    with torch.inference_mode():
+        result["eager_s"] = statistics.median(time_call(lambda: ensemble(x), reps, device))
     try:
         fn = torch.compile(ensemble)
         with torch.inference_mode():
@@ -508,7 +518,7 @@ def compile_case(task_name, precision, ensemble, x, reps, device, eager_s) -> di
             sync(device)
             result["compile_s"] = time.perf_counter() - start
             result["compiled_s"] = statistics.median(time_call(lambda: fn(x), reps, device))
-        result["speedup"] = eager_s / result["compiled_s"]
+        result["speedup"] = result["eager_s"] / result["compiled_s"]
     except Exception as err:  # noqa: BLE001 - reported, not fatal: the library never compiles
         result["error"] = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
     return result
@@ -575,12 +585,14 @@ def fused_layer_table(rows: list[dict]) -> str:
 def compile_table(rows: list[dict]) -> str:
     out = []
     for r in rows:
+        start = [r["task"], r["precision"], r["rows"], benchlib.fmt_ms(r.get("planner_s"))]
         if "error" in r:
-            out.append([r["task"], r["precision"], r["rows"], "-", benchlib.fmt_ms(r["eager_s"]), "-", r["error"]])
+            out.append([*start, "-", benchlib.fmt_ms(r["eager_s"]), "-", r["error"]])
         else:
-            out.append([r["task"], r["precision"], r["rows"], f"{r['compile_s']:.1f}", benchlib.fmt_ms(r["eager_s"]),
+            out.append([*start, f"{r['compile_s']:.1f}", benchlib.fmt_ms(r["eager_s"]),
                         benchlib.fmt_ms(r["compiled_s"]), benchlib.fmt_ratio(r["speedup"])])
-    return benchlib.markdown_table(["task", "precision", "rows", "compile s", "eager ms", "compiled ms", "speed-up"], out)
+    return benchlib.markdown_table(["task", "precision", "rows", "planner's forward ms", "compile s",
+                                    "eager ms (same module)", "compiled ms", "speed-up"], out)
 
 
 # ----------------------------------------------------------------------------- tasks

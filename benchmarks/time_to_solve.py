@@ -8,16 +8,23 @@
 
 For each seed, starts ``python -m mbexplore train cartpole --agent A --seed S
 --preset P --steps N --quiet --out DIR [key=value ...]`` as a subprocess,
-polls DIR/results.csv (written atomically, one row per episode) every
-``--poll`` seconds, and stops the run at the first episode whose return
+polls DIR/results.csv (appended one row per episode; a row cut off mid-write
+is skipped until it is whole) every ``--poll`` seconds, and stops the run at the first episode whose return
 reaches ``--target``. The time counted is from the subprocess's start
 (interpreter start-up and imports included) to the poll that sees that row;
 the run's own ``wall_time`` column for the episode is reported beside it.
 
 With ``--with-mbrl-lib`` it also runs ``benchmarks/mbrl_lib/time_to_solve.py``
-(mbrl-lib's own PETS with its own cart-pole preset, in the mbrl-lib virtualenv)
-for the same seeds, alternating with ours seed by seed, and reports the ratio
-of the medians (mbrl-lib / ours).
+(mbrl-lib's own PETS with its own cart-pole preset, in the mbrl-lib virtualenv,
+which is created first if missing) for the same seeds, alternating with ours
+seed by seed, and reports the ratio of the medians (mbrl-lib / ours). This is
+the issue's comparison as a new user meets it, each library at its own
+cart-pole preset: the hyperparameters differ (mbrl-lib's preset has 7 ensemble
+members and a 5,000-step cap), unlike the planning comparisons of
+``compare_mbrl_lib.py``. Both sides run on the same device (``--device``).
+
+A Ctrl-C, SIGTERM or hang-up stops the run in progress (each side's runs sit
+in sessions of their own and are stopped by this script) and exits 130.
 """
 
 from __future__ import annotations
@@ -50,23 +57,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--target", type=float, default=200.0, help="episode return that counts as solved (default 200)")
     p.add_argument("--timeout", type=float, default=3600.0, help="seconds per seed before giving up (default 3600)")
     p.add_argument("--poll", type=float, default=0.5, help="seconds between looks at results.csv (default 0.5)")
-    p.add_argument("--device", default=None, help="passed to mbexplore train --device")
+    p.add_argument("--device", default="auto",
+                   help="where both sides' models run (default auto: CUDA if present, else the CPU)")
     p.add_argument("--threads", type=int, default=None,
                    help="OMP_NUM_THREADS / MKL_NUM_THREADS for the runs (default: unset, torch's own)")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="config override for mbexplore train (repeatable)")
     p.add_argument("--keep", metavar="DIR", help="keep the run directories under DIR")
     p.add_argument("--with-mbrl-lib", action="store_true", help="also time mbrl-lib's own PETS on the same seeds")
-    p.add_argument("--mbrl-python", default=None,
-                   help="python of the mbrl-lib venv (default $MBRL_VENV/bin/python, else /tmp/mbrl-venv/bin/python)")
+    benchlib.add_mbrl_venv_args(p)
     p.add_argument("--mbrl-override", action="append", default=[], metavar="KEY=VALUE",
                    help="hydra override for the mbrl-lib side (repeatable; e.g. for a smoke run)")
     benchlib.add_record_args(p)
     args = p.parse_args(argv)
-    if args.steps is None:
-        from mbexplore.config import load_config
+    from mbexplore.config import load_config
+    from mbexplore.runner.build import resolve_device
 
+    if args.steps is None:
         args.steps = load_config("cartpole", args.agent, preset=args.preset).train.num_steps
+    try:  # resolved once here, so that both sides run on the same device
+        args.device = str(resolve_device(args.device))
+    except (RuntimeError, ValueError) as err:
+        p.error(f"--device: {err}")
     return args
 
 
@@ -91,29 +103,17 @@ def read_episodes(path: Path) -> list[dict]:
         return rows
 
 
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)  # mbexplore's own Ctrl-C path: exits cleanly
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def solve_ours(args, seed: int, root: Path) -> dict:
     run_dir = root / f"seed_{seed}"
     cmd = [sys.executable, "-m", "mbexplore", "train", "cartpole", "--agent", args.agent, "--seed", str(seed),
            "--preset", args.preset, "--steps", str(args.steps), "--out", str(run_dir), "--overwrite", "--quiet"]
-    if args.device:
-        cmd += ["--device", args.device]
-    cmd += args.override
+    cmd += ["--device", args.device, *args.override]
     log_path = root / f"seed_{seed}.log"
     result = {"seed": seed, "solved": False, "wall_s": None, "env_step": None, "episode": None,
               "run_wall_time_s": None, "episodes": 0, "best_return": None, "exit": None}
     with log_path.open("w") as log:
         start = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(args.threads))
+        proc = benchlib.start_child(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(args.threads))
         try:
             while True:
                 rows = read_episodes(run_dir / "results.csv")
@@ -133,7 +133,7 @@ def solve_ours(args, seed: int, root: Path) -> dict:
                     break
                 time.sleep(args.poll)
         finally:
-            stop(proc)
+            benchlib.stop_child(proc, signal.SIGINT)  # mbexplore's own Ctrl-C path: exits cleanly
     if not result["solved"]:
         result["elapsed_s"] = time.perf_counter() - start
         if result["exit"] not in (0, "timeout"):
@@ -141,21 +141,24 @@ def solve_ours(args, seed: int, root: Path) -> dict:
     return result
 
 
-def solve_mbrl(args, seed: int, root: Path) -> dict:
-    python = Path(args.mbrl_python) if args.mbrl_python else (
-        Path(os.environ.get("MBRL_VENV", benchlib.MBRL_VENV_DEFAULT)) / "bin" / "python")
-    if not python.exists():
-        raise SystemExit(f"time_to_solve: no mbrl-lib venv at {python}; run: bash benchmarks/mbrl_lib/setup_venv.sh")
+def solve_mbrl(args, seed: int, root: Path, python: Path) -> dict:
     out_json = root / f"mbrl_seed_{seed}.json"
     cmd = [str(python), str(MBRL_TTS), "--seeds", str(seed), "--target", str(args.target), "--timeout",
-           str(args.timeout), "--poll", str(args.poll), "--json", str(out_json)]
+           str(args.timeout), "--poll", str(args.poll), "--device", args.device, "--json", str(out_json)]
     if args.threads is not None:
         cmd += ["--threads", str(args.threads)]
     for item in args.mbrl_override:
         cmd += ["--override", item]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=child_env(args.threads))
-    if proc.returncode != 0 or not out_json.exists():
-        raise RuntimeError(f"mbrl_lib/time_to_solve.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    err_path = root / f"mbrl_seed_{seed}.stderr"
+    with err_path.open("w") as err:
+        proc = benchlib.start_child(cmd, stdout=subprocess.DEVNULL, stderr=err, env=child_env(args.threads))
+        try:
+            returncode = proc.wait()
+        finally:
+            # SIGTERM: the mbrl-lib script then stops its own worker before it exits.
+            benchlib.stop_child(proc, signal.SIGTERM, grace_s=30.0)
+    if returncode != 0 or not out_json.exists():
+        raise RuntimeError(f"mbrl_lib/time_to_solve.py failed ({returncode}):\n{err_path.read_text()[-3000:]}")
     return json.loads(out_json.read_text())["results"][0]
 
 
@@ -172,6 +175,24 @@ def describe(r: dict) -> str:
     return f"not solved (exit {r['exit']}, best return {r['best_return']}, {r['episodes']} episodes)"
 
 
+def run_seeds(args, seeds: list[int], root: Path, mbrl_python: Path | None,
+              ours: list[dict], theirs: list[dict]) -> None:
+    """Each seed on both sides, the order alternating seed by seed; results appended to ``ours``/``theirs``."""
+    for i, seed in enumerate(seeds):
+        order = ["ours", "mbrl"] if i % 2 == 0 else ["mbrl", "ours"]
+        for side in order:
+            if side == "ours":
+                r = solve_ours(args, seed, root)
+                ours.append(r)
+                print(f"mbexplore seed {seed}: {describe(r)}", file=sys.stderr)
+                if "log_tail" in r:
+                    print(r["log_tail"], file=sys.stderr)
+            elif mbrl_python is not None:
+                r = solve_mbrl(args, seed, root, mbrl_python)
+                theirs.append(r)
+                print(f"mbrl-lib  seed {seed}: {describe(r)}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -181,22 +202,16 @@ def main(argv=None) -> int:
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    info = benchlib.machine_info()
+    info = benchlib.machine_info(device=args.device)
+    mbrl_python = benchlib.mbrl_venv_python(args) if args.with_mbrl_lib else None
     ours, theirs = [], []
     try:
-        for i, seed in enumerate(seeds):
-            order = ["ours", "mbrl"] if i % 2 == 0 else ["mbrl", "ours"]
-            for side in order:
-                if side == "ours":
-                    r = solve_ours(args, seed, root)
-                    ours.append(r)
-                    print(f"mbexplore seed {seed}: {describe(r)}", file=sys.stderr)
-                    if "log_tail" in r:
-                        print(r["log_tail"], file=sys.stderr)
-                elif args.with_mbrl_lib:
-                    r = solve_mbrl(args, seed, root)
-                    theirs.append(r)
-                    print(f"mbrl-lib  seed {seed}: {describe(r)}", file=sys.stderr)
+        with benchlib.signals_as_interrupt():
+            run_seeds(args, seeds, root, mbrl_python, ours, theirs)
+    except KeyboardInterrupt:
+        print(f"time_to_solve: interrupted; {len(ours)} of our runs and {len(theirs)} of mbrl-lib's were "
+              "done, nothing recorded", file=sys.stderr)
+        return 130
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
@@ -209,10 +224,10 @@ def main(argv=None) -> int:
     rows += [["mbrl-lib", r["seed"], "yes" if r["solved"] else "no", fmt_s(r["wall_s"]), r["env_step"] or "-",
               "-", fmt_s(r["best_return"])] for r in theirs]
     med_ours, med_theirs = median_or_none(ours), median_or_none(theirs)
-    desc = (f"`mbexplore train cartpole --agent {args.agent} --preset {args.preset} --steps {args.steps}"
-            + (" " + " ".join(args.override) if args.override else "") + "`")
+    desc = (f"`mbexplore train cartpole --agent {args.agent} --preset {args.preset} --steps {args.steps} "
+            f"--device {args.device}" + (" " + " ".join(args.override) if args.override else "") + "`")
     body = (f"Time to the first episode with return >= {args.target:g}: {desc}"
-            + (" against mbrl-lib 0.2.0's PETS with its own pets_cartpole preset"
+            + (" against mbrl-lib 0.2.0's PETS with its own pets_cartpole preset, on the same device"
                + (f" (overrides: {' '.join(args.mbrl_override)})" if args.mbrl_override else "")
                if args.with_mbrl_lib else "")
             + "\n\n" + benchlib.markdown_table(

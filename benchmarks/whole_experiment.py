@@ -33,6 +33,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -44,6 +45,7 @@ from mbexplore.analysis.reference import ReferenceRuns, find_reference_dir
 from mbexplore.analysis.report import mark_table
 from mbexplore.analysis.runs import discover_runs, group_runs
 from mbexplore.config import load_config
+from mbexplore.runner.build import resolve_device
 
 TASK = "cartpole"
 SEGMENTS_FILE = "whole_experiment_segments.json"
@@ -125,30 +127,49 @@ def _write_segments(path: Path, segments: list[dict]) -> None:
     os.replace(tmp, path)
 
 
-def run_sweep_timed(cmd: list[str], segments_path: Path | None, earlier: list[dict]) -> tuple[int, float]:
-    """Run the sweep; (exit code, wall seconds of this segment plus the earlier ones).
+def run_sweep_timed(cmd: list[str], segments_path: Path | None,
+                    earlier: list[dict]) -> tuple[int, float, bool]:
+    """Run the sweep; (exit code, wall seconds of this segment plus the earlier ones, interrupted).
 
     With ``segments_path`` this segment's time so far is rewritten every
-    :data:`HEARTBEAT_S` seconds, so a kill of this script loses at most that.
+    :data:`HEARTBEAT_S` seconds, so a SIGKILL of this script loses at most that.
+
+    The sweep runs in a session of its own (``benchlib.start_child``). A Ctrl-C,
+    SIGTERM or hang-up of this script is passed on to it as one SIGINT, and the
+    script waits while the sweep stops its workers: a ``kill`` of this script
+    alone used to leave the sweep training on, unsupervised and untimed, and
+    the ``--resume`` after it then found every run locked by that sweep.
     """
     segment = {"started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "seconds": 0.0, "complete": False}
     start = time.perf_counter()
     if segments_path is not None:
         _write_segments(segments_path, [*earlier, segment])  # --resume finds it even after an early kill
-    proc = subprocess.Popen(cmd)
-    while True:
+    interrupted = False
+    with benchlib.signals_as_interrupt():
+        proc = benchlib.start_child(cmd)
         try:
-            returncode = proc.wait(timeout=HEARTBEAT_S)
-            break
-        except subprocess.TimeoutExpired:
-            if segments_path is not None:
-                segment["seconds"] = time.perf_counter() - start
-                _write_segments(segments_path, [*earlier, segment])
+            while True:
+                try:
+                    try:
+                        returncode = proc.wait(timeout=HEARTBEAT_S)
+                        break
+                    except subprocess.TimeoutExpired:
+                        if segments_path is not None:
+                            segment["seconds"] = time.perf_counter() - start
+                            _write_segments(segments_path, [*earlier, segment])
+                except KeyboardInterrupt:
+                    interrupted = True  # each interrupt reaches the sweep once, as if typed at it
+                    if proc.poll() is None:
+                        proc.send_signal(signal.SIGINT)
+        except BaseException:  # e.g. a full disk under the heartbeat: never leave the sweep running
+            benchlib.stop_child(proc, grace_s=120.0)
+            raise
+    interrupted = interrupted and returncode != 0  # an interrupt as the sweep finished changes nothing
     segment["seconds"] = time.perf_counter() - start
     segment["complete"] = returncode == 0
     if segments_path is not None:
         _write_segments(segments_path, [*earlier, segment])
-    return returncode, sum(s["seconds"] for s in earlier) + segment["seconds"]
+    return returncode, sum(s["seconds"] for s in earlier) + segment["seconds"], interrupted
 
 
 def main(argv=None) -> int:
@@ -169,15 +190,23 @@ def main(argv=None) -> int:
     if args.keep:
         root.mkdir(parents=True, exist_ok=True)
         segments_path = root / SEGMENTS_FILE
-    info = benchlib.machine_info()
+    device_name = next((o.split("=", 1)[1] for o in reversed(args.override) if o.startswith("device=")), "auto")
+    info = benchlib.machine_info(device=str(resolve_device(device_name)))
     cmd = sweep_command(args, root)
     print(" ".join(cmd), file=sys.stderr)
     if earlier and earlier[-1]["complete"]:
         # The sweep finished in an earlier segment: report it, run nothing.
         returncode, wall_s, segments = 0, sum(s["seconds"] for s in earlier), len(earlier)
     else:
-        returncode, wall_s = run_sweep_timed(cmd, segments_path, earlier)
+        returncode, wall_s, interrupted = run_sweep_timed(cmd, segments_path, earlier)
         segments = len(earlier) + 1
+        if interrupted:
+            again = (f"the same command with --resume (--keep {args.keep})" if args.keep
+                     else "nothing to continue: without --keep the runs were temporary")
+            print(f"interrupted after {wall_s:.0f} s; {again}", file=sys.stderr)
+            if not args.keep:
+                shutil.rmtree(root.parent, ignore_errors=True)
+            return 130
     try:
         if returncode != 0:
             print(f"the sweep failed (exit {returncode}) after {wall_s:.0f} s", file=sys.stderr)

@@ -20,6 +20,7 @@ VENV="${MBRL_VENV:-/tmp/mbrl-venv}"
 PYTHON="${PYTHON:-python3}"
 TORCH_VERSION="${TORCH_VERSION:-2.13.0}"
 
+rm -f "$VENV/.mbexplore-bench-ready"
 if [[ ! -x "$VENV/bin/python" ]]; then
     "$PYTHON" -m venv "$VENV"
 fi
@@ -54,4 +55,7 @@ mbrl.util.create_handler_from_str("cartpole_continuous")
 print(f"mbrl {mbrl.__version__}, torch {torch.__version__}, hydra {hydra.__version__}, "
       f"omegaconf {omegaconf.__version__}, gymnasium {gymnasium.__version__}, numpy {numpy.__version__}")
 PY
+# The benchmarks take the venv as ready only with this file (benchlib.MBRL_READY_MARKER):
+# a run of this script cut short is redone rather than half-used.
+touch "$VENV/.mbexplore-bench-ready"
 echo "mbrl-lib venv ready: $VENV/bin/python"

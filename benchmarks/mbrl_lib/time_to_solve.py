@@ -50,6 +50,9 @@ import time
 import warnings
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # benchlib: the standard library only
+import benchlib  # noqa: E402
+
 # mbrl-lib's repository file action_optimizer/cem.yaml, missing from the 0.2.0 wheel.
 CEM_OPTIMIZER_CONFIG = {
     "_target_": "mbrl.planning.CEMOptimizer",
@@ -163,16 +166,6 @@ def read_returns(path: Path) -> list[tuple[int, float]]:
     return rows
 
 
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def solve_one(args: argparse.Namespace, seed: int, root: Path) -> dict:
     work_dir = root / f"seed_{seed}"
     if work_dir.exists():
@@ -185,7 +178,7 @@ def solve_one(args: argparse.Namespace, seed: int, root: Path) -> dict:
         cmd += ["--override", item]
     log = (root / f"seed_{seed}.log").open("w")
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    proc = benchlib.start_child(cmd, stdout=log, stderr=subprocess.STDOUT)
     result = {"seed": seed, "solved": False, "wall_s": None, "env_step": None, "episodes": 0,
               "best_return": None, "exit": None}
     try:
@@ -206,12 +199,23 @@ def solve_one(args: argparse.Namespace, seed: int, root: Path) -> dict:
                 break
             time.sleep(args.poll)
     finally:
-        stop(proc)
+        benchlib.stop_child(proc, signal.SIGTERM, grace_s=15.0)  # mbrl-lib's loop has no handler: it ends there
         log.close()
     if not result["solved"]:
         result["elapsed_s"] = time.perf_counter() - start
         result["log_tail"] = (root / f"seed_{seed}.log").read_text()[-2000:]
     return result
+
+
+def solve_all(args: argparse.Namespace, seeds: list[int], root: Path, results: list[dict]) -> None:
+    for seed in seeds:
+        r = solve_one(args, seed, root)
+        results.append(r)
+        what = (f"solved in {r['wall_s']:.1f} s (episode ending at env step {r['env_step']})" if r["solved"]
+                else f"not solved (exit {r['exit']}, best return {r['best_return']}, {r['episodes']} episodes)")
+        print(f"mbrl-lib seed {seed}: {what}", file=sys.stderr)
+        if not r["solved"] and r["exit"] not in (0, "timeout"):
+            print(r.get("log_tail", ""), file=sys.stderr)
 
 
 def main(argv=None) -> int:
@@ -223,14 +227,11 @@ def main(argv=None) -> int:
     root.mkdir(parents=True, exist_ok=True)
     results = []
     try:
-        for seed in seeds:
-            r = solve_one(args, seed, root)
-            results.append(r)
-            what = (f"solved in {r['wall_s']:.1f} s (episode ending at env step {r['env_step']})" if r["solved"]
-                    else f"not solved (exit {r['exit']}, best return {r['best_return']}, {r['episodes']} episodes)")
-            print(f"mbrl-lib seed {seed}: {what}", file=sys.stderr)
-            if not r["solved"] and r["exit"] not in (0, "timeout"):
-                print(r.get("log_tail", ""), file=sys.stderr)
+        with benchlib.signals_as_interrupt():  # a SIGTERM from time_to_solve.py stops the worker too
+            solve_all(args, seeds, root, results)
+    except KeyboardInterrupt:
+        print(f"mbrl-lib time_to_solve: interrupted after {len(results)} seed(s)", file=sys.stderr)
+        return 130
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)

@@ -1,0 +1,178 @@
+"""The benchmark scripts' shared helpers (benchmarks/benchlib.py): child processes, signals, files.
+
+The benchmarks themselves are measurements, not tests; these are the parts of
+them whose failure would leave runs training unsupervised or files half-written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import types
+from pathlib import Path
+
+import pytest
+
+BENCH_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCH_DIR))
+import benchlib  # noqa: E402
+
+pytestmark = pytest.mark.skipif(os.name != "posix", reason="process sessions and signals are POSIX")
+
+
+def test_write_json_replaces_the_file_whole_and_leaves_no_partial(tmp_path):
+    target = tmp_path / "out" / "report.json"
+    benchlib.write_json(str(target), {"a": 1})
+    benchlib.write_json(str(target), {"a": 2, "b": [1, 2]})
+    assert json.loads(target.read_text()) == {"a": 2, "b": [1, 2]}
+    assert sorted(p.name for p in target.parent.iterdir()) == ["report.json"]
+
+
+def test_write_json_without_a_path_writes_nothing(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    benchlib.write_json(None, {"a": 1})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_signals_as_interrupt_turns_sigterm_into_keyboard_interrupt_and_restores_the_handler():
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with benchlib.signals_as_interrupt():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises before this ends
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def _sleeper(tmp_path: Path, on_sigint: str) -> list[str]:
+    """A child that writes 'ready', then sleeps; on SIGINT it writes ``on_sigint`` and exits 130 (or ignores it)."""
+    script = tmp_path / "child.py"
+    script.write_text(textwrap.dedent(f"""
+        import signal, sys, time, pathlib
+        out = pathlib.Path({str(tmp_path / 'child.log')!r})
+        def handler(signum, frame):
+            out.write_text(out.read_text() + {on_sigint!r} + "\\n")
+            if {on_sigint!r} == "stopped":
+                sys.exit(130)
+        signal.signal(signal.SIGINT, handler)
+        out.write_text("ready\\n")
+        time.sleep(60)
+    """))
+    return [sys.executable, str(script)]
+
+
+def _wait_ready(log: Path) -> None:
+    deadline = time.monotonic() + 30
+    while not (log.exists() and log.read_text().startswith("ready")):
+        assert time.monotonic() < deadline, "the child never started"
+        time.sleep(0.05)
+
+
+def test_start_child_puts_the_child_in_a_session_of_its_own(tmp_path):
+    proc = benchlib.start_child(_sleeper(tmp_path, "stopped"))
+    try:
+        _wait_ready(tmp_path / "child.log")
+        assert os.getsid(proc.pid) == proc.pid != os.getsid(0)
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_stop_child_asks_first_and_the_child_exits_on_its_own(tmp_path):
+    proc = benchlib.start_child(_sleeper(tmp_path, "stopped"))
+    _wait_ready(tmp_path / "child.log")
+    benchlib.stop_child(proc, signal.SIGINT, grace_s=20)
+    assert proc.returncode == 130
+    assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "stopped"]
+
+
+def test_stop_child_kills_a_child_that_ignores_the_request(tmp_path):
+    proc = benchlib.start_child(_sleeper(tmp_path, "ignored"))
+    _wait_ready(tmp_path / "child.log")
+    start = time.monotonic()
+    benchlib.stop_child(proc, signal.SIGINT, grace_s=0.5)
+    assert proc.returncode == -signal.SIGKILL
+    assert time.monotonic() - start < 30
+    assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "ignored"]
+
+
+def test_stop_child_of_a_finished_child_sends_nothing(tmp_path):
+    proc = benchlib.start_child([sys.executable, "-c", "pass"])
+    proc.wait()
+    benchlib.stop_child(proc)  # must not raise (no process left to signal)
+    assert proc.returncode == 0
+
+
+def test_mbrl_venv_python_with_no_install_names_the_setup_command(tmp_path, monkeypatch):
+    monkeypatch.setenv("MBRL_VENV", str(tmp_path / "venv"))
+    args = types.SimpleNamespace(mbrl_python=None, no_install=True)
+    with pytest.raises(SystemExit, match=r"no ready mbrl-lib venv at .*venv \(--no-install given\).*setup_venv\.sh"):
+        benchlib.mbrl_venv_python(args)
+
+
+def test_mbrl_venv_python_takes_a_venv_as_ready_only_with_the_marker(tmp_path, monkeypatch):
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    (venv / "bin" / "python").write_text("")
+    monkeypatch.setenv("MBRL_VENV", str(venv))
+    args = types.SimpleNamespace(mbrl_python=None, no_install=True)
+    with pytest.raises(SystemExit, match="no ready mbrl-lib venv"):  # cut short: no marker yet
+        benchlib.mbrl_venv_python(args)
+    (venv / benchlib.MBRL_READY_MARKER).write_text("")
+    assert benchlib.mbrl_venv_python(args) == venv / "bin" / "python"
+
+
+def test_mbrl_venv_python_uses_a_given_interpreter_as_it_is_and_refuses_a_missing_one(tmp_path):
+    given = tmp_path / "python"
+    given.write_text("")
+    assert benchlib.mbrl_venv_python(types.SimpleNamespace(mbrl_python=str(given), no_install=True)) == given
+    with pytest.raises(SystemExit, match="no such interpreter"):
+        benchlib.mbrl_venv_python(types.SimpleNamespace(mbrl_python=str(tmp_path / "nope"), no_install=False))
+
+
+def test_setup_script_writes_the_marker_only_at_its_end():
+    script = benchlib.MBRL_SETUP.read_text()
+    assert benchlib.MBRL_READY_MARKER in script
+    removes = script.index(f'rm -f "$VENV/{benchlib.MBRL_READY_MARKER}"')
+    writes = script.index(f'touch "$VENV/{benchlib.MBRL_READY_MARKER}"')
+    assert removes < script.index("pip install") < script.index("Smoke import") < writes
+
+
+def test_machine_lines_say_when_a_present_gpu_was_not_used():
+    info = {"cpu_model": "cpu", "cpu_count": 2, "flags": {}, "torch_version": "t", "torch_threads": 1,
+            "python": "3", "cuda_device": "Some GPU", "cuda_version": "12", "device": "cpu"}
+    gpu_line = [line for line in benchlib.machine_lines(info) if line.startswith("- GPU")]
+    assert gpu_line == ["- GPU: Some GPU (CUDA 12); not used: the measured code ran on cpu"]
+    info["device"] = "cuda:0"
+    assert [line for line in benchlib.machine_lines(info) if line.startswith("- GPU")] == ["- GPU: Some GPU (CUDA 12)"]
+
+
+def test_whole_experiment_passes_an_interrupt_on_to_the_sweep_once_and_waits_for_it(tmp_path):
+    """The benchmark's own wait loop, with a stand-in for the sweep: a SIGTERM of the script reaches
+    the child as one SIGINT, the child finishes its cleanup, and the segment is kept as interrupted."""
+    runner = tmp_path / "runner.py"
+    runner.write_text(textwrap.dedent(f"""
+        import json, sys
+        sys.path.insert(0, {str(BENCH_DIR)!r})
+        import whole_experiment
+        code, seconds, interrupted = whole_experiment.run_sweep_timed(
+            {_sleeper(tmp_path, "stopped")!r}, __import__("pathlib").Path({str(tmp_path / "seg.json")!r}), [])
+        print(json.dumps({{"code": code, "interrupted": interrupted}}))
+    """))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(BENCH_DIR), *sys.path]))
+    proc = subprocess.Popen([sys.executable, str(runner)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        _wait_ready(tmp_path / "child.log")
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert json.loads(out.strip().splitlines()[-1]) == {"code": 130, "interrupted": True}
+    assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "stopped"]
+    segment = json.loads((tmp_path / "seg.json").read_text())
+    assert len(segment) == 1 and segment[0]["complete"] is False
