@@ -37,6 +37,9 @@ TINY = ["--preset", "tiny", "--quiet"]
         (["train", "cartpole", "planner.horizon=5", "planner.horizon=6"], "planner.horizon is set twice"),
         (["train", "--resume"], "--resume needs a run directory: mbexplore train --resume RUN_DIR"),
         (["train", "cartpole", "planner.horizon=3", "--resume"], "overrides cannot be combined with --resume"),
+        (["train", "cartpole", "--resume", "planner.horizon=3"],
+         "overrides cannot be combined with --resume: a resumed run keeps its config.yaml ('planner.horizon=3' "
+         "was read as --resume's RUN_DIR)"),
         (["train", "cartpole", "--config", "/nonexistent/mine.yaml"], "config file '/nonexistent/mine.yaml' does not exist"),
         (["train", "cartpole", "dynamics.min_logvar=1", "dynamics.max_logvar=0.5"],
          "min_logvar (1.0) must be smaller than max_logvar (0.5)"),

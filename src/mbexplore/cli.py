@@ -129,8 +129,11 @@ def cmd_train(args) -> int:
     path: Path | None = None
     try:
         if args.resume is not False:
-            if overrides:
-                return _fail("overrides cannot be combined with --resume: a resumed run keeps its config.yaml")
+            # --resume's RUN_DIR is optional, so argparse hands it an override that follows it.
+            swallowed = isinstance(args.resume, str) and "=" in args.resume and not Path(args.resume).exists()
+            if overrides or swallowed:
+                return _fail("overrides cannot be combined with --resume: a resumed run keeps its config.yaml"
+                             + (f" ('{args.resume}' was read as --resume's RUN_DIR)" if swallowed else ""))
             # A resumed run keeps its config.yaml: options that would shape a new run
             # are refused rather than silently ignored.
             ignored = [name for name, given in [
