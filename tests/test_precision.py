@@ -1,4 +1,4 @@
-"""Reduced-precision planning (bf16): close to fp32 on a trained model, and still solves cart-pole."""
+"""Reduced-precision planning (bf16, fp16): close to fp32 on a trained model, and still solves cart-pole."""
 
 from __future__ import annotations
 
@@ -29,22 +29,28 @@ def trained_cartpole(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_bf16_first_action_is_close_to_fp32(trained_cartpole):
+def test_reduced_precision_first_action_is_close_to_fp32(trained_cartpole):
+    """bf16 and fp16 against fp32 from the same states and draws. fp16 has 3 more
+    mantissa bits than bf16 but 3 fewer exponent bits: a hidden activation or
+    log-variance out of its range would show up as a far-off (or NaN) action."""
     config, run = trained_cartpole
     config = config.model_copy(update={"planner": config.planner.model_copy(update={"population_size": 200})})
     states = np.random.default_rng(0).uniform(-0.05, 0.05, size=(10, 4)).astype(np.float32)
-    gaps = []
+    gaps = {"bf16": [], "fp16": []}
     for state in states:
         actions = {}
-        for precision in ("fp32", "bf16"):
+        for precision in ("fp32", *gaps):
             cfg = config.model_copy(update={"planner": config.planner.model_copy(update={"precision": precision})})
             model = copy.deepcopy(run.model)
             agent = build_mpc_agent(cfg, run.task, model, np.array([-1.0]), np.array([1.0]),
                                     torch.Generator().manual_seed(11))
             actions[precision] = agent.act(state)[0]
-        gaps.append(abs(actions["fp32"] - actions["bf16"]))
-    assert np.median(gaps) < FIRST_ACTION_TOLERANCE / 3, gaps
-    assert max(gaps) < FIRST_ACTION_TOLERANCE, gaps
+        for reduced, gap in gaps.items():
+            assert np.isfinite(actions[reduced]), (reduced, actions)
+            gap.append(abs(actions["fp32"] - actions[reduced]))
+    for reduced, gap in gaps.items():
+        assert np.median(gap) < FIRST_ACTION_TOLERANCE / 3, (reduced, gap)
+        assert max(gap) < FIRST_ACTION_TOLERANCE, (reduced, gap)
 
 
 @pytest.mark.slow
