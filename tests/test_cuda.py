@@ -8,7 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from torch.overrides import TorchFunctionMode
+from torch.utils._python_dispatch import TorchDispatchMode
+
 from mbexplore.config import load_config
+from mbexplore.planning.cem import truncated_standard_normal
 from mbexplore.runner.build import build_model, build_mpc_agent, resolve_device
 from mbexplore.tasks import get_task
 
@@ -103,3 +107,81 @@ def test_a_planned_step_on_cuda_synchronizes_only_for_its_action(optimizer, agen
     finally:
         torch.cuda.set_sync_debug_mode("default")
     assert plan.shape == (15, 1) and torch.isfinite(plan).all()
+
+
+# Operators that read a tensor's values on the host: on a GPU each waits for the device.
+HOST_READ_OPS = {"_local_scalar_dense", "item", "is_nonzero", "nonzero", "nonzero_static", "masked_select",
+                 "unique_dim", "_unique2", "unique_consecutive", "equal"}
+# Python-level calls that read tensor data on the host, or build a tensor from host data.
+HOST_CALLS = {"item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__", "__index__", "tensor", "as_tensor"}
+
+
+class _HostReads(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.ops: dict[str, int] = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func._schema.name.split("::")[-1]
+        if name in ("index", "index_put", "index_put_") and any(
+                isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in (args[1] if len(args) > 1 else ())):
+            name = "boolean mask index"  # its nonzero runs inside the operator, not through the dispatcher
+        if name in HOST_READ_OPS or name == "boolean mask index":
+            self.ops[name] = self.ops.get(name, 0) + 1
+        return func(*args, **(kwargs or {}))
+
+
+class _HostCalls(TorchFunctionMode):
+    def __init__(self):
+        super().__init__()
+        self.calls: dict[str, int] = {}
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        name = getattr(func, "__name__", "")
+        if name in HOST_CALLS:
+            self.calls[name] = self.calls.get(name, 0) + 1
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("optimizer", ["cem", "icem"])
+@pytest.mark.parametrize("agent", ["pets", "explore-random"])
+def test_a_planned_step_reads_nothing_back_to_the_host_on_the_cpu(monkeypatch, optimizer, agent):
+    """The CUDA test above, as far as a CPU can check it (it has never had a GPU to run on): every
+    operator of a planned step is recorded, and none reads a tensor's values on the host (``.item()``,
+    ``bool(t)``, ``nonzero``, boolean masks, ...) or builds a tensor from host data; on a GPU each would
+    be a synchronization or a copy. CEM draws as it does on a GPU (inverse CDF): on the CPU it keeps
+    torch's ``trunc_normal_``, whose checks read scalars back, free on a CPU."""
+    from mbexplore.exploration import ExplorationObjective
+
+    def as_on_a_gpu(tensor, mean, std, a, b, generator):
+        return tensor.copy_(truncated_standard_normal(tuple(tensor.shape), generator, tensor.device, tensor.dtype))
+
+    config = load_config("cartpole", agent, preset="tiny", overrides=[f"planner.optimizer={optimizer}", "device=cpu"])
+    task = get_task("cartpole", 200)
+    model = build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(0))
+    objective = ExplorationObjective(epsilon=0.5) if agent != "pets" else None
+    agent_ = build_mpc_agent(config, task, model, np.array([-1.0]), np.array([1.0]),
+                             torch.Generator().manual_seed(0), step_objective=objective)
+    monkeypatch.setattr(torch.nn.init, "trunc_normal_", as_on_a_gpu)  # after the weights' own initialization
+    obs = torch.zeros(4)
+    agent_.plan_actions(obs.numpy())  # warm-up: the workspace, the warm-start plan
+    reads, calls = _HostReads(), _HostCalls()
+    with torch.inference_mode(), calls, reads:
+        plan = agent_.optimizer.optimize(lambda population: agent_.sampler.evaluate(obs, population), agent_.plan,
+                                         agent_.sampler.generator)
+    assert plan.shape == (15, 1) and torch.isfinite(plan).all()
+    assert reads.ops == {} and calls.calls == {}
+
+
+def test_the_host_read_probe_sees_what_it_looks_for():
+    """The probe of the test above, on code that does read back: it must not be blind."""
+    reads, calls = _HostReads(), _HostCalls()
+    x = torch.arange(6.0)
+    with torch.inference_mode(), calls, reads:
+        x.sum().item()
+        bool((x > 2).any())
+        x[x > 2]
+        x[x > 2] = 0.0
+        torch.tensor([1.0])
+    assert {"item", "is_nonzero", "boolean mask index"} <= set(reads.ops)
+    assert {"item", "__bool__", "tensor"} <= set(calls.calls)
