@@ -98,18 +98,30 @@ def test_already_evaluated_needs_the_requested_episodes_of_the_seed():
 
 
 @pytest.mark.slow
-def test_two_evaluations_of_one_run_at_the_same_moment_keep_both_their_rows(tmp_path):
+def test_two_evaluations_of_one_run_at_the_same_moment_keep_both_their_rows(tmp_path, monkeypatch):
+    import mbexplore.analysis.evaluate as evaluate_module
+
     path = tmp_path / "evaluation.csv"
 
     def rows(checkpoint, variant):
         return [{"checkpoint": checkpoint, "task_variant": variant, "episode": 0, "return": 1.5, "eval_seed": 7}]
 
     record_evaluation_rows(path, rows(100, "default"))
+    # The writer says when it asks for the lock, so that "still waiting" below means blocked
+    # on the lock, not merely slow to start (a slow start alone could pass without any lock).
+    asking = threading.Event()
+
+    def announced_lock(lock_path):
+        asking.set()
+        return exclusive_file_lock(lock_path)
+
+    monkeypatch.setattr(evaluate_module, "exclusive_file_lock", announced_lock)
     # Another evaluation is between its read and its write of evaluation.csv ...
     with exclusive_file_lock(tmp_path / ".evaluation.lock"):
         other_rows = read_csv(path, EVALUATION_COLUMNS)
         writer = threading.Thread(target=record_evaluation_rows, args=(path, rows(200, "default")))
         writer.start()
+        assert asking.wait(timeout=30), "record_evaluation_rows never asked for the evaluation lock"
         writer.join(timeout=0.5)
         assert writer.is_alive()  # ... so this one waits for it instead of merging into the old file
         write_csv(path, EVALUATION_COLUMNS, merge_evaluation_rows(other_rows, rows(100, "backwards")))
