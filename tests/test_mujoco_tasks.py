@@ -137,6 +137,13 @@ def test_walker2d_is_gymnasiums_observation():
     np.testing.assert_array_equal(obs, expected)
 
 
+def test_walker2d_runs_the_model_of_the_thesiss_walker2d_v2():
+    """The thesis ran gym's Walker2d-v2, whose right foot has friction 0.9 (v5's model: 1.9)."""
+    sim = get_task("walker2d", 1000).make_env().unwrapped
+    friction = {name: float(sim.model.geom(name).friction[0]) for name in ("foot_geom", "foot_left_geom")}
+    assert friction == {"foot_geom": 0.9, "foot_left_geom": 1.9}
+
+
 def test_reacher_forward_kinematics_match_mujoco():
     """The torch end effector equals MuJoCo's site position on random configurations (1e-5)."""
     from mbexplore.tasks.reacher import end_effector

@@ -128,8 +128,13 @@ class PetsHalfCheetahEnv(HalfCheetahEnv):
 # ----------------------------------------------------------------- walker2d
 
 
+WALKER_MODEL_FILE = "walker2d.xml"
+"""Gymnasium's Walker2d model of v2-v4 (right foot friction 0.9, left 1.9), which the thesis ran
+(``gym___Walker2d-v2`` in its run configs); v5's own model gives both feet 1.9."""
+
+
 class SpecWalker2dEnv(Walker2dEnv):
-    """Gymnasium's Walker2d-v5 with the thesis's reward and termination (SPEC).
+    """Gymnasium's Walker2d-v5 environment on the v2-v4 model, with the thesis's reward and termination (SPEC).
 
     Observation (17): gymnasium's, ``[qpos[1:] (8), clip(qvel, -10, 10) (9)]``
     (obs[0] height, obs[1] torso angle, obs[8] forward velocity). Reward
@@ -141,7 +146,7 @@ class SpecWalker2dEnv(Walker2dEnv):
 
     def __init__(self, direction: float = 1.0, **kwargs):
         self.direction = float(direction)
-        super().__init__(**kwargs)
+        super().__init__(**{"xml_file": WALKER_MODEL_FILE, **kwargs})
         self.observation_space = _float32_box(17)
 
     def _get_obs(self) -> np.ndarray:

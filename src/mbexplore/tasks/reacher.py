@@ -11,6 +11,14 @@ angles: :func:`end_effector` is the arm's forward kinematics in torch, built
 from the same constants as the MuJoCo model (a test checks it against
 MuJoCo's site position). The thesis's model input is the raw state and its
 ``no_delta_list`` is ``[0]`` (the first joint angle's target is its next value).
+
+The thesis's code (PETS's ``get_EE_pos``, in its environment and its planner
+alike) rebuilt each frame after a hinge from a cross product that comes out
+negated when the hinge's sine is positive: within the joint limits (elbow and
+wrist flex both in [-2.3, 0]) it equals this kinematics; past the elbow's
+soft limit of 0 it bends the wrist the other way. Both our environment and
+our planner use the exact kinematics, so they agree with each other and with
+the simulated arm everywhere.
 """
 
 from __future__ import annotations
