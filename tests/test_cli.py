@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 
 import pytest
+import torch
 
 TINY = ["--preset", "tiny", "--quiet"]
 
@@ -72,6 +73,20 @@ def test_a_binary_config_file_is_one_line_for_train_and_config(cli, tmp_path):
         assert result.returncode == 2, result.stderr
         assert result.stderr.strip().splitlines() == [f"mbexplore: error: cannot read {path}: not a UTF-8 text (YAML) file"]
     assert not (tmp_path / "runs").exists()
+
+
+def test_version_names_mbexplore_and_the_libraries_a_bug_report_needs(cli):
+    import tomllib
+    from pathlib import Path
+
+    import mbexplore
+
+    declared = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["version"]
+    result = cli("--version")
+    assert result.returncode == 0, result.stderr
+    line = result.stdout.strip()
+    assert line.startswith(f"mbexplore {declared}, torch {torch.__version__.split('+')[0]}")
+    assert mbexplore.__version__ == declared and "gymnasium " in line and "mujoco " in line
 
 
 def test_tasks_lists_tasks_and_presets(cli):

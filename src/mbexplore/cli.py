@@ -40,8 +40,24 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _version_line() -> str:
+    """mbexplore's version and the versions of what a bug report needs (torch's build names its CUDA)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import mbexplore
+
+    parts = [f"mbexplore {mbexplore.__version__}"]
+    for package in ("torch", "gymnasium", "mujoco"):
+        try:
+            parts.append(f"{package} {version(package)}")
+        except PackageNotFoundError:
+            parts.append(f"{package} not installed")
+    return ", ".join(parts)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mbexplore", description="Sample-efficient model-based RL: PETS with ensemble-disagreement exploration.")
+    parser.add_argument("--version", action="version", version=_version_line())
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     train = sub.add_parser("train", help="train an agent on a task", description="Train an agent on a task.")
