@@ -323,6 +323,23 @@ def test_a_run_killed_before_its_first_checkpoint_restarts_without_its_old_tenso
     resumed.close()
 
 
+def test_a_run_whose_state_was_removed_is_refused_not_started_over(tmp_path):
+    """A run that got somewhere but lost checkpoints/state.pt (pruned, copied without *.pt) keeps
+    its logs: the resume refuses with one line, also when asked for more steps."""
+    from mbexplore.runner.api import RunDirectoryError, resume_run, start_run
+
+    run_dir = tmp_path / "run"
+    start_run(_tiny_config(), run_dir).run(progress=False, until=210)
+    (run_dir / "checkpoints" / "state.pt").unlink()
+    files = lambda: {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"}  # noqa: E731
+    before = files()
+    for num_steps in (None, 5000):
+        with pytest.raises(RunDirectoryError, match=r"state.pt is missing, though the run had reached step 2\d\d: "
+                                                     r"nothing to continue from; restore that file, or start"):
+            resume_run(run_dir, num_steps=num_steps)
+    assert files() == before and (run_dir / "tensorboard").is_dir()
+
+
 def test_a_resume_clears_the_temporaries_of_a_trainer_killed_mid_write(tmp_path):
     from mbexplore.runner.api import resume_run, start_run
 

@@ -142,6 +142,17 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
             config.train.num_steps = num_steps
         run = TrainingRun(config, directory, task)
         if not run.load_checkpoint():
+            status = directory.status()
+            reached = status.get("env_step")
+            if status.get("status") == "finished" or (isinstance(reached, int) and reached > 0):
+                # status.json counts steps only once a state.pt holding them was written: the
+                # state was removed since (pruned, or a copy without *.pt). Starting over would
+                # delete the logs of a run that got somewhere.
+                raise RunDirectoryError(
+                    f"{directory.state_path} is missing, though the run had reached step {reached}: nothing "
+                    "to continue from; restore that file, or start the run again with --overwrite "
+                    "(its logs are left as they are)"
+                )
             # Killed before its first checkpoint: start over, keeping nothing half-done
             # (TensorBoard too: a writer starting at step 0 purges no earlier events).
             for log in (run.results, run.model_log, run.uncertainty_log):
