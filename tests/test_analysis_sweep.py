@@ -6,6 +6,7 @@ import inspect
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -42,7 +43,7 @@ def test_local_sweep_runs_the_grid_and_a_second_call_skips_it(tmp_path):
         config = (run / "config.yaml").read_text()
         assert f"seed: {seed}\n" in config and "population_size: 20\n" in config and "num_steps: 210\n" in config
     assert "cartpole/pets/seed_0" in result.stdout and "2 finished" in result.stdout
-    assert "(local, 2 at a time, 1 torch thread each)" in result.stdout
+    assert re.search(r"\(local, 2 at a time, \d+ torch threads? each\)", result.stdout)  # cores // workers
     before = [(r / "results.csv").read_bytes() for r in runs]
 
     again = run_cli("sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "1", "--out", str(out), *TINY)
@@ -310,6 +311,46 @@ def test_a_run_process_that_dies_fails_its_own_run_only(tmp_path):
     assert inspect.signature(run_local).parameters["target"].default is run_job_in_process  # the default body
 
 
+class _NeedsTwoArguments(Exception):
+    """Pickles, but cannot be unpickled: its one stored argument does not fit its __init__."""
+
+    def __init__(self, what, why):
+        super().__init__(f"{what}: {why}")
+
+
+def _reports_then_lingers_or_sends_what_cannot_be_read(job, connection):
+    """A run process body for the test below: seed 0 reports (no episode finished: NaN) and takes
+    a while to exit, as a real run's process does after importing torch; seed 1 sends an error
+    that the sweep cannot read back."""
+    if job.seed == 0:
+        connection.send(("outcome", {"outcome": "started", "finished": False, "env_step": 50,
+                                     "last_return": float("nan")}))
+        connection.close()
+        time.sleep(1.5)
+    else:
+        connection.send(("error", _NeedsTwoArguments("disk", "gone")))
+        connection.close()
+
+
+def test_a_run_that_reported_is_waited_for_without_spinning_and_an_unreadable_error_fails_it_alone(tmp_path):
+    from mbexplore.analysis.sweep import _picklable, run_local
+
+    jobs = plan_sweep(["cartpole"], ["pets"], [0, 1], tmp_path, preset="tiny", steps=210)
+    table = ProgressTable(jobs, stream=io.StringIO(), started_at=0.0)
+    polls = []
+    table.poll = lambda: polls.append(time.monotonic())
+    run_local(jobs, 2, table, refresh=30.0, target=_reports_then_lingers_or_sends_what_cannot_be_read)
+    # Each pass waits for something new (a result, an exit) or the 30 s refresh: a handful of passes,
+    # not one per microsecond while seed 0's process lingers after its result.
+    assert len(polls) <= 6, len(polls)
+    rows = {row.job.seed: row for row in table.rows.values()}
+    assert rows[0].state == "paused" and rows[0].last_return is None and rows[0].env_step == 50
+    assert rows[1].state == "failed" and "the run's result could not be read back (TypeError" in rows[1].error
+    # What a real run's process sends is checked the same way before it goes: as a RuntimeError.
+    converted = _picklable(_NeedsTwoArguments("disk", "gone"))
+    assert type(converted) is RuntimeError and str(converted) == "_NeedsTwoArguments: disk: gone"
+
+
 def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):
     stray = tmp_path / "sweep" / "cartpole" / "pets" / "seed_0"
     stray.mkdir(parents=True)
@@ -501,6 +542,29 @@ def test_the_rate_stays_known_between_the_sparse_progress_of_long_episodes(tmp_p
     # Past the window the newest old-enough sample is the current step itself: anchored before it.
     assert row.seconds_per_step(1901.0) == pytest.approx(1.901)
     assert row.seconds_per_step(3000.0) == pytest.approx(3.0)  # no progress since: slower
+
+
+@pytest.mark.slow
+def test_a_private_ray_instance_stays_on_loopback_even_if_ray_was_imported_without_the_setting(monkeypatch):
+    """As in a notebook that imported Ray before mbexplore: Ray's copy of the cluster setting is on
+    (Linux's default), which would make it take 127.0.0.1 for the machine's network address."""
+    ray = pytest.importorskip("ray")
+    from ray._private import ray_constants
+
+    from mbexplore.analysis.sweep import import_ray, start_private_loopback_ray
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "1")
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", True)
+    assert not ray.is_initialized()
+    import_ray(private=True)  # the environment for the processes Ray starts
+    assert os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0"
+    start_private_loopback_ray(ray)
+    try:
+        assert {node["NodeManagerAddress"] for node in ray.nodes()} == {"127.0.0.1"}
+        assert ray_constants.ENABLE_RAY_CLUSTER is True  # given back as it was found
+    finally:
+        ray.shutdown()
 
 
 @pytest.mark.slow

@@ -106,6 +106,14 @@ def test_bad_configuration_is_one_line_naming_the_problem(kwargs, fragment):
     assert "\n" not in message
 
 
+def test_a_task_without_presets_is_named_as_the_problem_without_known_tasks():
+    """mbexplore.load_config (no known_tasks): a misspelt or custom task is the problem, not the preset."""
+    with pytest.raises(ConfigError) as info:
+        load_config("cartpol")
+    assert str(info.value) == ("no presets for task 'cartpol' (tasks with presets: cartpole, halfcheetah, reacher, "
+                               "walker2d); configure a task of your own with ExperimentConfig(task=...) directly")
+
+
 def test_yaml_file_with_misspelled_key(tmp_path):
     path = tmp_path / "mine.yaml"
     path.write_text("planner:\n  population_size: 100\n  num_iteratons: 3\n")

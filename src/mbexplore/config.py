@@ -336,10 +336,14 @@ def load_config(
     if agent not in AGENTS:
         raise ConfigError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
     presets = task_presets(base_task)
-    if preset not in presets:
+    if not presets:
+        shipped = sorted(p.name for p in (PRESET_ROOT / "tasks").iterdir() if task_presets(p.name))
         raise ConfigError(
-            f"unknown preset '{preset}' for task '{base_task}' (allowed: {', '.join(presets) or 'none'})"
+            f"no presets for task '{base_task}' (tasks with presets: {', '.join(shipped)}); "
+            "configure a task of your own with ExperimentConfig(task=...) directly"
         )
+    if preset not in presets:
+        raise ConfigError(f"unknown preset '{preset}' for task '{base_task}' (allowed: {', '.join(presets)})")
     task_layer = _load_yaml(
         (PRESET_ROOT / "tasks" / base_task / f"{preset}.yaml").read_text(), f"preset {base_task}/{preset}"
     )

@@ -190,6 +190,8 @@ def cmd_sweep(args) -> int:
         else:
             sweep.run_ray(jobs, table, address=args.address, cpus_per_run=cpus, gpus_per_run=gpus,
                           max_retries=args.max_retries, refresh=args.refresh)
+    except AnalysisError as err:  # e.g. a private Ray instance that did not stay on loopback
+        return _fail(str(err))
     except KeyboardInterrupt:
         print("\ninterrupted; run the same sweep command again to continue (runs resume from their checkpoints)",
               file=sys.stderr)

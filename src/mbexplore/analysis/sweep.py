@@ -26,6 +26,7 @@ read from each run's ``status.json`` and ``results.csv``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -342,6 +343,7 @@ class ProgressTable:
             if reached_stop(directory, row.job):
                 row.state = "skipped"
                 row.env_step = int(directory.status().get("env_step") or 0)
+                row.last_return = _last_result(directory.path / "results.csv")[1]
 
     def poll(self) -> None:
         """Read every unfinished run's progress from its files."""
@@ -374,8 +376,9 @@ class ProgressTable:
         else:
             row.state = "finished" if outcome.get("finished", True) else "paused"
         row.env_step = int(outcome.get("env_step") or row.env_step)
-        if outcome.get("last_return") is not None:
-            row.last_return = outcome["last_return"]
+        last = outcome.get("last_return")
+        if last is not None and math.isfinite(last):  # NaN: no episode finished yet (e.g. --until inside the first)
+            row.last_return = last
 
     def lines(self) -> list[str]:
         width = max(len("run"), *(len(r.job.label) for r in self.rows.values()))
@@ -450,11 +453,22 @@ def run_job_in_process(job: SweepJob, connection) -> None:
 
 
 def _picklable(error: BaseException) -> BaseException:
+    """``error`` if the sweep can read it back from the pipe, else a RuntimeError saying the same."""
     try:
-        pickle.dumps(error)
+        pickle.loads(pickle.dumps(error))  # loads too: an __init__ needing more than its args fails only there
         return error
     except Exception:  # noqa: BLE001 - e.g. an exception holding a lock or an open file
         return RuntimeError(f"{type(error).__name__}: {error}")
+
+
+def _receive(receiver) -> tuple | bool:
+    """What a run's process sent, False when it sent nothing; a message that cannot be read is its error."""
+    try:
+        return receiver.recv()
+    except (EOFError, OSError):
+        return False  # the process ended without sending: see _outcome_of
+    except Exception as error:  # noqa: BLE001 - one run's unreadable result fails that run, not the sweep
+        return ("error", RuntimeError(f"the run's result could not be read back ({type(error).__name__}: {error})"))
 
 
 def run_local(
@@ -483,24 +497,22 @@ def run_local(
                 job = queue.pop(0)
                 receiver, sender = context.Pipe(duplex=False)
                 process = context.Process(target=target, args=(job, sender), name=f"mbexplore {job.label}")
+                # Listed before it starts: an interrupt right after start() still finds it to stop.
+                running[process] = [job, receiver, None]
                 process.start()
                 sender.close()  # the child holds its own end: EOF here when it is gone
-                running[process] = [job, receiver, None]
+            # A receiving end that has delivered stays readable (at EOF) once the child closes it:
+            # waited on only until then, or the loop would spin while the child exits.
             ready = multiprocessing.connection.wait(
-                [p.sentinel for p in running] + [entry[1] for entry in running.values()], timeout=refresh)
+                [p.sentinel for p in running] + [entry[1] for entry in running.values() if entry[2] is None],
+                timeout=refresh)
             for process, entry in running.items():
                 if entry[2] is None and entry[1] in ready:
-                    try:
-                        entry[2] = entry[1].recv()
-                    except (EOFError, OSError):
-                        entry[2] = False  # the process ended without sending: see below
+                    entry[2] = _receive(entry[1])
             for process in [p for p in running if p.exitcode is not None]:
                 job, receiver, result = running.pop(process)
                 if result is None and receiver.poll():
-                    try:
-                        result = receiver.recv()
-                    except (EOFError, OSError):
-                        result = None
+                    result = _receive(receiver)
                 receiver.close()
                 process.join()
                 table.finish(job, *_outcome_of(process, result))
@@ -530,6 +542,7 @@ def _outcome_of(process, result) -> tuple[dict | None, BaseException | None]:
 
 def _stop_processes(processes: Sequence, timeout: float = 30.0) -> None:
     """Terminate the runs' processes now and wait for them to end (killed if they do not)."""
+    processes = [p for p in processes if p.pid is not None]  # one interrupted before it started: nothing to stop
     for process in processes:
         if process.is_alive():
             process.terminate()
@@ -567,6 +580,38 @@ def import_ray(private: bool = False):
     return ray
 
 
+LOOPBACK = "127.0.0.1"
+
+
+def start_private_loopback_ray(ray) -> None:
+    """A Ray instance of this process's own on 127.0.0.1: loopback only, no dashboard.
+
+    Ray reads ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER`` once, when it is first
+    imported: imported earlier in the process (a notebook, the user's own code),
+    it would take 127.0.0.1 for the machine's network address. So the driver's
+    copy of that setting is switched off for this start too (the processes Ray
+    starts read the environment, set by :func:`import_ray`), and the address
+    Ray bound is checked: anything but loopback is shut down and refused.
+    """
+    try:
+        from ray._private import ray_constants
+    except ImportError:  # a Ray that moved it: the check below still holds
+        ray_constants = None
+    previous = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    if ray_constants is not None and previous is not None:
+        ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        ray.init(address="local", _node_ip_address=LOOPBACK, include_dashboard=False, log_to_driver=False)
+    finally:
+        if ray_constants is not None and previous is not None:
+            ray_constants.ENABLE_RAY_CLUSTER = previous
+    bound = sorted({node["NodeManagerAddress"] for node in ray.nodes()})
+    if bound != [LOOPBACK]:
+        ray.shutdown()
+        raise AnalysisError(f"the private Ray instance bound {', '.join(bound)}, not {LOOPBACK}; start Python with "
+                            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 set before Ray is imported, or give --address")
+
+
 def run_ray(
     jobs: Sequence[SweepJob],
     table: ProgressTable,
@@ -589,12 +634,14 @@ def run_ray(
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            # A private instance stays on this machine: loopback only (see PRIVATE_RAY_ENVIRONMENT), no dashboard.
-            ray.init(address="local", _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False)
+            start_private_loopback_ray(ray)
         started_here = True
     try:
+        # A lost worker or node is retried by Ray regardless; of the run's own exceptions only
+        # the I/O errors may go away (a full or flaky disk). The others (a run in use, a config
+        # or checkpoint refused) would fail the same way again after rebuilding the run each time.
         remote = ray.remote(execute_job).options(
-            num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=max_retries, retry_exceptions=True
+            num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=max_retries, retry_exceptions=[OSError]
         )
         refs = {}
         for job in jobs:
