@@ -351,6 +351,34 @@ def test_a_run_that_reported_is_waited_for_without_spinning_and_an_unreadable_er
     assert type(converted) is RuntimeError and str(converted) == "_NeedsTwoArguments: disk: gone"
 
 
+def _reports_its_visible_gpu(job, connection):
+    """A run process body for the test below: what a run would see as its GPUs."""
+    from mbexplore.analysis.sweep import show_only_its_gpu
+
+    show_only_its_gpu(job)
+    time.sleep(0.3 if job.seed < 2 else 0.0)  # the first two overlap, so they need different GPUs
+    connection.send(("outcome", {"outcome": "started", "finished": True, "env_step": 210,
+                                 "last_return": float(os.environ.get("CUDA_VISIBLE_DEVICES", "-1") or -1)}))
+    connection.close()
+
+
+def test_a_local_sweep_on_several_gpus_gives_each_run_the_least_busy_one(tmp_path, monkeypatch):
+    from mbexplore.analysis.sweep import run_local
+
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    jobs = plan_sweep(["cartpole"], ["pets"], [0, 1, 2], tmp_path, preset="tiny", steps=210)
+    cpu_job = plan_sweep(["cartpole"], ["pets"], [3], tmp_path, preset="tiny", steps=210, overrides=["device=cpu"])
+    table = ProgressTable([*jobs, *cpu_job], stream=io.StringIO(), started_at=0.0)
+    run_local([*jobs, *cpu_job], 2, table, refresh=0.1, target=_reports_its_visible_gpu, gpus=["4", "7"])
+    seen = {row.job.seed: row.last_return for row in table.rows.values()}
+    assert {seen[0], seen[1]} == {4.0, 7.0}  # running together: one GPU each
+    assert seen[2] in (4.0, 7.0)  # started when one of them was free again
+    assert seen[3] == -1.0  # a CPU run is shown no GPU of its own choosing
+    one = ProgressTable(jobs, stream=io.StringIO(), started_at=0.0)
+    run_local(jobs, 2, one, refresh=0.1, target=_reports_its_visible_gpu, gpus=["0"])
+    assert {row.last_return for row in one.rows.values()} == {-1.0}  # one GPU: nothing to spread
+
+
 def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):
     stray = tmp_path / "sweep" / "cartpole" / "pets" / "seed_0"
     stray.mkdir(parents=True)

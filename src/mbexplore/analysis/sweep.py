@@ -57,6 +57,7 @@ class SweepJob:
     config: dict  # the validated ExperimentConfig, as JSON-ready data
     threads: int = 1
     until: int | None = None  # stop (resumably) at this env step; None: run to train.num_steps
+    visible_gpu: str | None = None  # local backend on several GPUs: the one GPU this run's process sees
 
     @property
     def label(self) -> str:
@@ -81,6 +82,43 @@ def available_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
+
+
+def local_gpus() -> list[str]:
+    """The GPUs a local sweep may spread its runs over: CUDA_VISIBLE_DEVICES's entries, or 0..N-1."""
+    try:
+        import torch
+
+        count = torch.cuda.device_count()  # honours CUDA_VISIBLE_DEVICES
+    except Exception:  # noqa: BLE001 - no usable CUDA: no GPUs
+        return []
+    listed = [d.strip() for d in os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",") if d.strip()]
+    return listed[:count] if listed else [str(i) for i in range(count)]
+
+
+class GpuSpreader:
+    """Gives each starting run of a local sweep the least-busy GPU, when there are several.
+
+    Without it every ``auto``/``cuda`` run of a local sweep on a multi-GPU
+    machine would land on ``cuda:0``. A run's process is shown only its GPU
+    (CUDA_VISIBLE_DEVICES), where it is ``cuda:0``: its config.yaml keeps the
+    device it was given, so it resumes anywhere (Ray does the same per task).
+    A run configured for a given GPU (``cuda:1``) or the CPU is left alone.
+    """
+
+    def __init__(self, gpus: list[str]):
+        self.load = {gpu: 0 for gpu in gpus} if len(gpus) > 1 else {}
+
+    def assign(self, job: SweepJob) -> SweepJob:
+        if not self.load or job.config.get("device", "auto") not in ("auto", "cuda"):
+            return job
+        gpu = min(self.load, key=lambda g: self.load[g])  # the first of the least busy
+        self.load[gpu] += 1
+        return dataclasses.replace(job, visible_gpu=gpu)
+
+    def release(self, job: SweepJob) -> None:
+        if job.visible_gpu in self.load:
+            self.load[job.visible_gpu] -= 1
 
 
 def default_workers(cores: int | None = None) -> int:
@@ -440,8 +478,15 @@ def _one_line(error: BaseException) -> str:
 # ----------------------------------------------------------------------------- backends
 
 
+def show_only_its_gpu(job: SweepJob) -> None:
+    """In a run's own process, before CUDA starts there: the job's one GPU, which it sees as cuda:0."""
+    if job.visible_gpu is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = job.visible_gpu
+
+
 def run_job_in_process(job: SweepJob, connection) -> None:
     """A run's own process: one job, and its outcome (or its exception) sent back through the pipe."""
+    show_only_its_gpu(job)
     try:
         result = ("outcome", execute_job(job))
     except BaseException as error:  # noqa: BLE001 - reported to the sweep, as one line
@@ -477,6 +522,7 @@ def run_local(
     table: ProgressTable,
     refresh: float = 2.0,
     target: Callable[[SweepJob, Any], None] = run_job_in_process,
+    gpus: list[str] | None = None,
 ) -> None:
     """Every job in its own spawned process, ``workers`` at a time.
 
@@ -484,17 +530,20 @@ def run_local(
     (the kernel's out-of-memory killer, a crash in native code) fails its own
     run only; in a ``ProcessPoolExecutor`` it would break the pool and fail
     every run in flight. ``target`` is the process body (tests replace it).
+    ``gpus`` (default :func:`local_gpus`): with several, the runs are spread
+    over them (:class:`GpuSpreader`).
     """
     queue = [j for j in jobs if table.rows[j.run_dir].state != "skipped"]
     if not queue:
         table.draw()
         return
     context = multiprocessing.get_context("spawn")
+    spreader = GpuSpreader(local_gpus() if gpus is None else gpus)
     running: dict[Any, list] = {}  # process -> [job, receiving end, result or None]
     try:
         while queue or running:
             while queue and len(running) < workers:
-                job = queue.pop(0)
+                job = spreader.assign(queue.pop(0))
                 receiver, sender = context.Pipe(duplex=False)
                 process = context.Process(target=target, args=(job, sender), name=f"mbexplore {job.label}")
                 # Listed before it starts: an interrupt right after start() still finds it to stop.
@@ -515,6 +564,7 @@ def run_local(
                     result = _receive(receiver)
                 receiver.close()
                 process.join()
+                spreader.release(job)
                 table.finish(job, *_outcome_of(process, result))
             table.poll()
             table.draw()
