@@ -76,12 +76,13 @@ def test_a_binary_config_file_is_one_line_for_train_and_config(cli, tmp_path):
 
 
 def test_version_names_mbexplore_and_the_libraries_a_bug_report_needs(cli):
-    import tomllib
+    import re
     from pathlib import Path
 
     import mbexplore
 
-    declared = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["version"]
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    declared = re.search(r'^version = "([^"]+)"$', pyproject, re.MULTILINE).group(1)  # tomllib: Python 3.11+
     result = cli("--version")
     assert result.returncode == 0, result.stderr
     line = result.stdout.strip()
