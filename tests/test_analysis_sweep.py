@@ -379,6 +379,20 @@ def test_a_local_sweep_on_several_gpus_gives_each_run_the_least_busy_one(tmp_pat
     assert {row.last_return for row in one.rows.values()} == {-1.0}  # one GPU: nothing to spread
 
 
+def test_the_ray_backend_gets_its_resources_per_run_as_numbers(tmp_path, monkeypatch):
+    """What cmd_sweep hands run_ray (a list of GPUs there once made Ray refuse every sweep)."""
+    pytest.importorskip("ray")
+    from mbexplore.analysis import sweep
+
+    seen = {}
+    monkeypatch.setattr(sweep, "run_ray", lambda jobs, table, **kwargs: seen.update(kwargs))
+    monkeypatch.setattr(sweep, "import_ray", lambda private=False: None)
+    assert main(["sweep", "--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--out", str(tmp_path / "s"),
+                 "--backend", "ray", "--gpus-per-run", "0.5", "--cpus-per-run", "2", "--preset", "tiny"]) == 0
+    assert seen["gpus_per_run"] == 0.5 and seen["cpus_per_run"] == 2.0
+    assert isinstance(seen["gpus_per_run"], float) and isinstance(seen["cpus_per_run"], float)
+
+
 def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):
     stray = tmp_path / "sweep" / "cartpole" / "pets" / "seed_0"
     stray.mkdir(parents=True)

@@ -144,6 +144,21 @@ def test_walker2d_runs_the_model_of_the_thesiss_walker2d_v2():
     assert friction == {"foot_geom": 0.9, "foot_left_geom": 1.9}
 
 
+def test_a_walker2d_run_begun_on_the_v5_model_is_not_resumed_on_another(tmp_path):
+    from mbexplore.tasks.mujoco_support import load_mujoco_env_state, save_mujoco_env_state
+
+    task = get_task("walker2d", 1000)
+    env = task.make_env()
+    env.reset(seed=0)
+    state = save_mujoco_env_state(env)
+    assert state["extra"] == {"model_file": "walker2d.xml"}
+    load_mujoco_env_state(task.make_env(), state)  # the same model: goes on
+    del state["extra"]["model_file"]  # as a checkpoint from before the model file was recorded
+    with pytest.raises(RuntimeError, match=r"began on gymnasium's walker2d_v5.xml model and this mbexplore "
+                                           r"simulates walker2d.xml"):
+        load_mujoco_env_state(task.make_env(), state)
+
+
 def test_reacher_forward_kinematics_match_mujoco():
     """The torch end effector equals MuJoCo's site position on random configurations (1e-5)."""
     from mbexplore.tasks.reacher import end_effector

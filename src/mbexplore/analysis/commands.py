@@ -181,9 +181,9 @@ def cmd_sweep(args) -> int:
     table = sweep.ProgressTable(jobs)
     where = (f"local, {workers} at a time, {threads} torch thread{'s' if threads != 1 else ''} each"
              if args.backend == "local" else f"ray ({args.address or 'private instance on 127.0.0.1'})")
-    gpus = sweep.local_gpus() if args.backend == "local" else []
-    if len(gpus) > 1 and any(job.config.get("device", "auto") in ("auto", "cuda") for job in jobs):
-        where += f", the runs spread over GPUs {', '.join(gpus)}"
+    spread_over = sweep.local_gpus() if args.backend == "local" else []
+    if len(spread_over) > 1 and any(job.config.get("device", "auto") in ("auto", "cuda") for job in jobs):
+        where += f", the runs spread over GPUs {', '.join(spread_over)}"
     stage = f"; every run stops at step {args.until} (--until)" if args.until is not None else ""
     print(f"sweep: {len(jobs)} run{'s' if len(jobs) != 1 else ''} under {Path(args.out).resolve()} ({where}){stage}",
           flush=True)
