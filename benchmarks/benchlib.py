@@ -175,6 +175,9 @@ def mbrl_venv_python(args) -> Path:
     python = venv / "bin" / "python"
     if (venv / MBRL_READY_MARKER).exists() and python.exists():
         return python
+    if python.exists() and _mbrl_imports(python):  # e.g. made before the marker existed: no reinstall
+        (venv / MBRL_READY_MARKER).write_text("")
+        return python
     if args.no_install:
         raise SystemExit(f"no ready mbrl-lib venv at {venv} (--no-install given); create it with: "
                          f"MBRL_VENV={venv} bash {MBRL_SETUP}")
@@ -185,6 +188,19 @@ def mbrl_venv_python(args) -> Path:
         raise SystemExit(f"creating the mbrl-lib venv at {venv} failed (exit {done.returncode}); "
                          f"its output is above; retry with: MBRL_VENV={venv} bash {MBRL_SETUP}")
     return python
+
+
+MBRL_SMOKE_IMPORT = ("import hydra, omegaconf, gymnasium, numpy, torch, mbrl, mbrl.models, mbrl.planning, "
+                     "mbrl.util.common, mbrl.algorithms.pets, mbrl.env.cartpole_continuous, mbrl.env.reward_fns, "
+                     "mbrl.env.termination_fns, mbrl.util; mbrl.util.create_handler_from_str('cartpole_continuous')")
+
+
+def _mbrl_imports(python: Path) -> bool:
+    """Whether ``python`` imports what the mbrl-lib side uses (setup_venv.sh's smoke import)."""
+    try:
+        return subprocess.run([str(python), "-c", MBRL_SMOKE_IMPORT], capture_output=True, timeout=300).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
 
 
 @contextlib.contextmanager
@@ -201,7 +217,9 @@ def signals_as_interrupt():
     def interrupt(signum, frame):
         raise KeyboardInterrupt
 
-    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    # A signal ignored on purpose stays ignored: SIGHUP under nohup, both in a batch job that asks so.
+    wanted = [sig for sig in (signal.SIGTERM, signal.SIGHUP) if signal.getsignal(sig) is not signal.SIG_IGN]
+    previous = {sig: signal.signal(sig, interrupt) for sig in wanted}
     try:
         yield
     finally:
@@ -214,20 +232,33 @@ def start_child(cmd: list[str], **popen_kwargs) -> subprocess.Popen:
     return subprocess.Popen(cmd, start_new_session=True, **popen_kwargs)
 
 
-def stop_child(proc: subprocess.Popen, first_signal: int = signal.SIGINT, grace_s: float = 20.0) -> None:
-    """Ask ``proc`` to stop with ``first_signal``; kill it after ``grace_s`` s, or at once on a second interrupt."""
+def stop_child(proc: subprocess.Popen, first_signal: int = signal.SIGTERM, grace_s: float = 20.0) -> None:
+    """Ask ``proc`` to stop with ``first_signal``; after ``grace_s`` s, or at once on a second
+    interrupt, kill its whole session (:func:`kill_child`).
+
+    SIGTERM by default: every mbexplore command takes it as a Ctrl-C, and unlike
+    SIGINT it is never found ignored (a script started with ``&`` from a
+    non-interactive shell passes an ignored SIGINT on to its children).
+    """
     if proc.poll() is not None:
         return
     proc.send_signal(first_signal)
     try:
         proc.wait(timeout=grace_s)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+        kill_child(proc)
     except KeyboardInterrupt:  # interrupted again while waiting: do not leave it behind
-        proc.kill()
-        proc.wait()
+        kill_child(proc)
         raise
+
+
+def kill_child(proc: subprocess.Popen) -> None:
+    """SIGKILL a :func:`start_child` child and every process of its session (a sweep's workers too)."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # the child leads its own process group
+    except ProcessLookupError:
+        pass
+    proc.wait()
 
 
 def append_results(title: str, info: dict, body: str, smoke: bool, notes: list[str] = (),

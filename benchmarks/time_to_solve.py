@@ -34,7 +34,6 @@ import csv
 import json
 import os
 import shutil
-import signal
 import statistics
 import subprocess
 import sys
@@ -113,8 +112,9 @@ def solve_ours(args, seed: int, root: Path) -> dict:
               "run_wall_time_s": None, "episodes": 0, "best_return": None, "exit": None}
     with log_path.open("w") as log:
         start = time.perf_counter()
-        proc = benchlib.start_child(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(args.threads))
+        proc = None
         try:
+            proc = benchlib.start_child(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(args.threads))
             while True:
                 rows = read_episodes(run_dir / "results.csv")
                 result["episodes"] = len(rows)
@@ -133,7 +133,8 @@ def solve_ours(args, seed: int, root: Path) -> dict:
                     break
                 time.sleep(args.poll)
         finally:
-            benchlib.stop_child(proc, signal.SIGINT)  # mbexplore's own Ctrl-C path: exits cleanly
+            if proc is not None:
+                benchlib.stop_child(proc)  # SIGTERM: mbexplore's Ctrl-C path, exits cleanly
     if not result["solved"]:
         result["elapsed_s"] = time.perf_counter() - start
         if result["exit"] not in (0, "timeout"):
@@ -151,12 +152,13 @@ def solve_mbrl(args, seed: int, root: Path, python: Path) -> dict:
         cmd += ["--override", item]
     err_path = root / f"mbrl_seed_{seed}.stderr"
     with err_path.open("w") as err:
-        proc = benchlib.start_child(cmd, stdout=subprocess.DEVNULL, stderr=err, env=child_env(args.threads))
+        proc = None
         try:
+            proc = benchlib.start_child(cmd, stdout=subprocess.DEVNULL, stderr=err, env=child_env(args.threads))
             returncode = proc.wait()
         finally:
-            # SIGTERM: the mbrl-lib script then stops its own worker before it exits.
-            benchlib.stop_child(proc, signal.SIGTERM, grace_s=30.0)
+            if proc is not None:  # SIGTERM: the mbrl-lib script then stops its own worker before it exits
+                benchlib.stop_child(proc, grace_s=30.0)
     if returncode != 0 or not out_json.exists():
         raise RuntimeError(f"mbrl_lib/time_to_solve.py failed ({returncode}):\n{err_path.read_text()[-3000:]}")
     return json.loads(out_json.read_text())["results"][0]

@@ -135,10 +135,12 @@ def run_sweep_timed(cmd: list[str], segments_path: Path | None,
     :data:`HEARTBEAT_S` seconds, so a SIGKILL of this script loses at most that.
 
     The sweep runs in a session of its own (``benchlib.start_child``). A Ctrl-C,
-    SIGTERM or hang-up of this script is passed on to it as one SIGINT, and the
-    script waits while the sweep stops its workers: a ``kill`` of this script
-    alone used to leave the sweep training on, unsupervised and untimed, and
-    the ``--resume`` after it then found every run locked by that sweep.
+    SIGTERM or hang-up of this script is passed on to it as one SIGTERM (the
+    sweep's Ctrl-C), and the script waits while the sweep stops its workers; a
+    second interrupt kills the sweep's whole session at once (its runs resume
+    from their checkpoints). A ``kill`` of this script alone used to leave the
+    sweep training on, unsupervised and untimed, and the ``--resume`` after it
+    then found every run locked by that sweep.
     """
     segment = {"started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "seconds": 0.0, "complete": False}
     start = time.perf_counter()
@@ -146,8 +148,9 @@ def run_sweep_timed(cmd: list[str], segments_path: Path | None,
         _write_segments(segments_path, [*earlier, segment])  # --resume finds it even after an early kill
     interrupted = False
     with benchlib.signals_as_interrupt():
-        proc = benchlib.start_child(cmd)
+        proc = None
         try:
+            proc = benchlib.start_child(cmd)
             while True:
                 try:
                     try:
@@ -158,11 +161,16 @@ def run_sweep_timed(cmd: list[str], segments_path: Path | None,
                             segment["seconds"] = time.perf_counter() - start
                             _write_segments(segments_path, [*earlier, segment])
                 except KeyboardInterrupt:
-                    interrupted = True  # each interrupt reaches the sweep once, as if typed at it
+                    if interrupted:  # the second: stop waiting for a clean stop
+                        benchlib.kill_child(proc)
+                        returncode = proc.returncode
+                        break
+                    interrupted = True
                     if proc.poll() is None:
-                        proc.send_signal(signal.SIGINT)
+                        proc.send_signal(signal.SIGTERM)
         except BaseException:  # e.g. a full disk under the heartbeat: never leave the sweep running
-            benchlib.stop_child(proc, grace_s=120.0)
+            if proc is not None:
+                benchlib.stop_child(proc, grace_s=120.0)
             raise
     interrupted = interrupted and returncode != 0  # an interrupt as the sweep finished changes nothing
     segment["seconds"] = time.perf_counter() - start

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import io
 import json
@@ -360,6 +361,25 @@ def _reports_its_visible_gpu(job, connection):
     connection.send(("outcome", {"outcome": "started", "finished": True, "env_step": 210,
                                  "last_return": float(os.environ.get("CUDA_VISIBLE_DEVICES", "-1") or -1)}))
     connection.close()
+
+
+def test_the_gpu_spreader_gives_the_least_busy_gpu_and_takes_it_back(tmp_path):
+    from mbexplore.analysis.sweep import GpuSpreader
+
+    jobs = plan_sweep(["cartpole"], ["pets"], [0, 1, 2, 3, 4], tmp_path, preset="tiny", steps=210)
+    spreader = GpuSpreader(["a", "b", "c"])
+    given = [spreader.assign(job) for job in jobs[:3]]
+    assert [job.visible_gpu for job in given] == ["a", "b", "c"] and spreader.load == {"a": 1, "b": 1, "c": 1}
+    spreader.release(given[1])
+    assert spreader.assign(jobs[3]).visible_gpu == "b"  # the one freed, not the first
+    spreader.release(given[0])
+    spreader.release(given[2])
+    assert spreader.load == {"a": 0, "b": 1, "c": 0}
+    assert spreader.assign(jobs[4]).visible_gpu == "a"
+    cpu = dataclasses.replace(jobs[0], config={**jobs[0].config, "device": "cpu"})
+    pinned = dataclasses.replace(jobs[0], config={**jobs[0].config, "device": "cuda:1"})
+    assert spreader.assign(cpu).visible_gpu is None and spreader.assign(pinned).visible_gpu is None
+    assert GpuSpreader(["only"]).assign(jobs[0]).visible_gpu is None
 
 
 def test_a_local_sweep_on_several_gpus_gives_each_run_the_least_busy_one(tmp_path, monkeypatch):

@@ -48,31 +48,61 @@ def test_signals_as_interrupt_turns_sigterm_into_keyboard_interrupt_and_restores
     assert signal.getsignal(signal.SIGTERM) is before
 
 
-def _sleeper(tmp_path: Path, on_sigint: str) -> list[str]:
-    """A child that writes 'ready', then sleeps; on SIGINT it writes ``on_sigint`` and exits 130 (or ignores it)."""
+def _sleeper(tmp_path: Path, on_request: str, grandchild: bool = False) -> list[str]:
+    """A child that writes 'ready', then sleeps; on SIGINT or SIGTERM it writes ``on_request`` and
+    exits 130 ("stopped") or goes on ("ignored"). Its pid (and its own child's, with ``grandchild``)
+    go to pids.txt, so a test can clean up whatever it leaves."""
     script = tmp_path / "child.py"
     script.write_text(textwrap.dedent(f"""
-        import signal, sys, time, pathlib
+        import os, signal, subprocess, sys, time, pathlib
         out = pathlib.Path({str(tmp_path / 'child.log')!r})
+        pids = [os.getpid()]
+        if {grandchild!r}:
+            pids.append(subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"]).pid)
+        pathlib.Path({str(tmp_path / 'pids.txt')!r}).write_text(" ".join(map(str, pids)))
         def handler(signum, frame):
-            out.write_text(out.read_text() + {on_sigint!r} + "\\n")
-            if {on_sigint!r} == "stopped":
+            out.write_text(out.read_text() + {on_request!r} + "\\n")
+            if {on_request!r} == "stopped":
                 sys.exit(130)
         signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
         out.write_text("ready\\n")
         time.sleep(60)
     """))
     return [sys.executable, str(script)]
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (exited, not yet reaped by its parent) counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+@pytest.fixture
+def cleanup(tmp_path):
+    """Kills whatever a test's children left running (they live in sessions of their own)."""
+    yield
+    pids = tmp_path / "pids.txt"
+    for pid in map(int, pids.read_text().split() if pids.exists() else []):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def _wait_ready(log: Path) -> None:
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 120
     while not (log.exists() and log.read_text().startswith("ready")):
         assert time.monotonic() < deadline, "the child never started"
         time.sleep(0.05)
 
 
-def test_start_child_puts_the_child_in_a_session_of_its_own(tmp_path):
+def test_start_child_puts_the_child_in_a_session_of_its_own(tmp_path, cleanup):
     proc = benchlib.start_child(_sleeper(tmp_path, "stopped"))
     try:
         _wait_ready(tmp_path / "child.log")
@@ -82,22 +112,37 @@ def test_start_child_puts_the_child_in_a_session_of_its_own(tmp_path):
         proc.wait()
 
 
-def test_stop_child_asks_first_and_the_child_exits_on_its_own(tmp_path):
+@pytest.mark.parametrize("request_signal", [signal.SIGTERM, signal.SIGINT])
+def test_stop_child_asks_first_and_the_child_exits_on_its_own(tmp_path, cleanup, request_signal):
     proc = benchlib.start_child(_sleeper(tmp_path, "stopped"))
     _wait_ready(tmp_path / "child.log")
-    benchlib.stop_child(proc, signal.SIGINT, grace_s=20)
+    benchlib.stop_child(proc, request_signal, grace_s=20)
     assert proc.returncode == 130
     assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "stopped"]
 
 
-def test_stop_child_kills_a_child_that_ignores_the_request(tmp_path):
-    proc = benchlib.start_child(_sleeper(tmp_path, "ignored"))
+def test_stop_child_kills_a_child_that_ignores_the_request_and_its_whole_session(tmp_path, cleanup):
+    proc = benchlib.start_child(_sleeper(tmp_path, "ignored", grandchild=True))
     _wait_ready(tmp_path / "child.log")
-    start = time.monotonic()
-    benchlib.stop_child(proc, signal.SIGINT, grace_s=0.5)
+    child, grandchild = map(int, (tmp_path / "pids.txt").read_text().split())
+    benchlib.stop_child(proc, grace_s=5)  # SIGTERM, ignored: killed after 5 s, with the process it started
     assert proc.returncode == -signal.SIGKILL
-    assert time.monotonic() - start < 30
     assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "ignored"]
+    deadline = time.monotonic() + 10
+    while _alive(grandchild) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(grandchild)
+
+
+def test_signals_as_interrupt_leaves_an_ignored_hangup_ignored():
+    before = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
+    try:
+        with benchlib.signals_as_interrupt():
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, before)
 
 
 def test_stop_child_of_a_finished_child_sends_nothing(tmp_path):
@@ -151,28 +196,42 @@ def test_machine_lines_say_when_a_present_gpu_was_not_used():
     assert [line for line in benchlib.machine_lines(info) if line.startswith("- GPU")] == ["- GPU: Some GPU (CUDA 12)"]
 
 
-def test_whole_experiment_passes_an_interrupt_on_to_the_sweep_once_and_waits_for_it(tmp_path):
-    """The benchmark's own wait loop, with a stand-in for the sweep: a SIGTERM of the script reaches
-    the child as one SIGINT, the child finishes its cleanup, and the segment is kept as interrupted."""
+def _timed_sweep_stand_in(tmp_path: Path, on_request: str) -> subprocess.Popen:
+    """whole_experiment's own wait loop in a process of its own, timing a stand-in for the sweep."""
     runner = tmp_path / "runner.py"
     runner.write_text(textwrap.dedent(f"""
         import json, sys
         sys.path.insert(0, {str(BENCH_DIR)!r})
         import whole_experiment
         code, seconds, interrupted = whole_experiment.run_sweep_timed(
-            {_sleeper(tmp_path, "stopped")!r}, __import__("pathlib").Path({str(tmp_path / "seg.json")!r}), [])
+            {_sleeper(tmp_path, on_request)!r}, __import__("pathlib").Path({str(tmp_path / "seg.json")!r}), [])
         print(json.dumps({{"code": code, "interrupted": interrupted}}))
     """))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(BENCH_DIR), *sys.path]))
-    proc = subprocess.Popen([sys.executable, str(runner)], stdout=subprocess.PIPE, text=True, env=env)
+    return subprocess.Popen([sys.executable, str(runner)], stdout=subprocess.PIPE, text=True, env=env)
+
+
+@pytest.mark.parametrize("sweep_stops", [True, False])
+def test_whole_experiment_passes_an_interrupt_on_to_the_sweep_and_a_second_one_kills_it(tmp_path, cleanup,
+                                                                                       sweep_stops):
+    """A SIGTERM of the script reaches the sweep once, as its Ctrl-C, and the script waits for it to
+    stop; a sweep that does not is killed at the second. Either way the segment is kept, unfinished."""
+    proc = _timed_sweep_stand_in(tmp_path, "stopped" if sweep_stops else "ignored")
     try:
-        _wait_ready(tmp_path / "child.log")
+        _wait_ready(tmp_path / "child.log")  # (the runner's imports come first: a slow start on a busy machine)
         proc.send_signal(signal.SIGTERM)
+        if not sweep_stops:
+            deadline = time.monotonic() + 60
+            while (tmp_path / "child.log").read_text().splitlines() != ["ready", "ignored"]:
+                assert time.monotonic() < deadline, "the first interrupt never reached the stand-in"
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert json.loads(out.strip().splitlines()[-1]) == {"code": 130, "interrupted": True}
-    assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "stopped"]
+    code = 130 if sweep_stops else -signal.SIGKILL
+    assert json.loads(out.strip().splitlines()[-1]) == {"code": code, "interrupted": True}
+    assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "stopped" if sweep_stops else "ignored"]
     segment = json.loads((tmp_path / "seg.json").read_text())
     assert len(segment) == 1 and segment[0]["complete"] is False

@@ -177,11 +177,12 @@ def solve_one(args: argparse.Namespace, seed: int, root: Path) -> dict:
     for item in args.override:
         cmd += ["--override", item]
     log = (root / f"seed_{seed}.log").open("w")
-    start = time.perf_counter()
-    proc = benchlib.start_child(cmd, stdout=log, stderr=subprocess.STDOUT)
     result = {"seed": seed, "solved": False, "wall_s": None, "env_step": None, "episodes": 0,
               "best_return": None, "exit": None}
+    start = time.perf_counter()
+    proc = None
     try:
+        proc = benchlib.start_child(cmd, stdout=log, stderr=subprocess.STDOUT)
         while True:
             rows = read_returns(work_dir / "results.csv")
             result["episodes"] = len(rows)
@@ -199,7 +200,8 @@ def solve_one(args: argparse.Namespace, seed: int, root: Path) -> dict:
                 break
             time.sleep(args.poll)
     finally:
-        benchlib.stop_child(proc, signal.SIGTERM, grace_s=15.0)  # mbrl-lib's loop has no handler: it ends there
+        if proc is not None:  # SIGTERM: mbrl-lib's loop has no handler, it ends there
+            benchlib.stop_child(proc, signal.SIGTERM, grace_s=15.0)
         log.close()
     if not result["solved"]:
         result["elapsed_s"] = time.perf_counter() - start

@@ -558,6 +558,8 @@ def run_local(
             for process, entry in running.items():
                 if entry[2] is None and entry[1] in ready:
                     entry[2] = _receive(entry[1])
+                if process.sentinel in ready:
+                    process.join()  # its exit is done but may not be reaped yet: exitcode None, sentinel ready
             for process in [p for p in running if p.exitcode is not None]:
                 job, receiver, result = running.pop(process)
                 if result is None and receiver.poll():
