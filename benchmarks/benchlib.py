@@ -176,7 +176,10 @@ def mbrl_venv_python(args) -> Path:
     if (venv / MBRL_READY_MARKER).exists() and python.exists():
         return python
     if python.exists() and _mbrl_imports(python):  # e.g. made before the marker existed: no reinstall
-        (venv / MBRL_READY_MARKER).write_text("")
+        try:
+            (venv / MBRL_READY_MARKER).write_text("")
+        except OSError:  # a read-only venv: checked again next time
+            pass
         return python
     if args.no_install:
         raise SystemExit(f"no ready mbrl-lib venv at {venv} (--no-install given); create it with: "
@@ -234,7 +237,7 @@ def start_child(cmd: list[str], **popen_kwargs) -> subprocess.Popen:
 
 def stop_child(proc: subprocess.Popen, first_signal: int = signal.SIGTERM, grace_s: float = 20.0) -> None:
     """Ask ``proc`` to stop with ``first_signal``; after ``grace_s`` s, or at once on a second
-    interrupt, kill its whole session (:func:`kill_child`).
+    interrupt, kill it with its process group (:func:`kill_child`).
 
     SIGTERM by default: every mbexplore command takes it as a Ctrl-C, and unlike
     SIGINT it is never found ignored (a script started with ``&`` from a
@@ -253,7 +256,8 @@ def stop_child(proc: subprocess.Popen, first_signal: int = signal.SIGTERM, grace
 
 
 def kill_child(proc: subprocess.Popen) -> None:
-    """SIGKILL a :func:`start_child` child and every process of its session (a sweep's workers too)."""
+    """SIGKILL a :func:`start_child` child and its process group: the processes it started
+    without a session of their own (a sweep's workers, the mbrl-lib script's worker)."""
     try:
         os.killpg(proc.pid, signal.SIGKILL)  # the child leads its own process group
     except ProcessLookupError:

@@ -146,33 +146,49 @@ def run_sweep_timed(cmd: list[str], segments_path: Path | None,
     start = time.perf_counter()
     if segments_path is not None:
         _write_segments(segments_path, [*earlier, segment])  # --resume finds it even after an early kill
-    interrupted = False
-    with benchlib.signals_as_interrupt():
-        proc = None
-        try:
-            proc = benchlib.start_child(cmd)
-            while True:
-                try:
-                    try:
-                        returncode = proc.wait(timeout=HEARTBEAT_S)
-                        break
-                    except subprocess.TimeoutExpired:
-                        if segments_path is not None:
-                            segment["seconds"] = time.perf_counter() - start
-                            _write_segments(segments_path, [*earlier, segment])
-                except KeyboardInterrupt:
-                    if interrupted:  # the second: stop waiting for a clean stop
-                        benchlib.kill_child(proc)
-                        returncode = proc.returncode
-                        break
-                    interrupted = True
-                    if proc.poll() is None:
-                        proc.send_signal(signal.SIGTERM)
-        except BaseException:  # e.g. a full disk under the heartbeat: never leave the sweep running
-            if proc is not None:
-                benchlib.stop_child(proc, grace_s=120.0)
-            raise
-    interrupted = interrupted and returncode != 0  # an interrupt as the sweep finished changes nothing
+    interrupts = passed_on = 0
+    proc: subprocess.Popen | None = None
+
+    def pass_on(signum=None, frame=None):
+        # Acts here rather than raising: an exception could land anywhere in the loop
+        # below, a second one inside the handling of the first.
+        nonlocal interrupts, passed_on
+        if signum is not None:
+            interrupts += 1
+        if proc is None or passed_on == interrupts:
+            return  # nothing new, or not started yet: passed on once it is
+        passed_on = interrupts
+        if interrupts == 1:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)  # the sweep's Ctrl-C: it stops its workers
+        else:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its workers, now
+            except ProcessLookupError:
+                pass
+
+    # An ignored signal stays ignored (SIGHUP under nohup).
+    watched = [s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP) if signal.getsignal(s) is not signal.SIG_IGN]
+    previous = {sig: signal.signal(sig, pass_on) for sig in watched}
+    try:
+        proc = benchlib.start_child(cmd)
+        pass_on()  # an interrupt that came while it started
+        while True:
+            try:
+                returncode = proc.wait(timeout=HEARTBEAT_S)
+                break
+            except subprocess.TimeoutExpired:
+                if segments_path is not None:
+                    segment["seconds"] = time.perf_counter() - start
+                    _write_segments(segments_path, [*earlier, segment])
+    except BaseException:  # e.g. a full disk under the heartbeat: never leave the sweep running
+        if proc is not None:
+            benchlib.stop_child(proc, grace_s=120.0)
+        raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    interrupted = interrupts > 0 and returncode != 0  # an interrupt as the sweep finished changes nothing
     segment["seconds"] = time.perf_counter() - start
     segment["complete"] = returncode == 0
     if segments_path is not None:

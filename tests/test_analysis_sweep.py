@@ -377,8 +377,12 @@ def test_the_gpu_spreader_gives_the_least_busy_gpu_and_takes_it_back(tmp_path):
     assert spreader.load == {"a": 0, "b": 1, "c": 0}
     assert spreader.assign(jobs[4]).visible_gpu == "a"
     cpu = dataclasses.replace(jobs[0], config={**jobs[0].config, "device": "cpu"})
-    pinned = dataclasses.replace(jobs[0], config={**jobs[0].config, "device": "cuda:1"})
+    pinned = dataclasses.replace(jobs[1], config={**jobs[1].config, "device": "cuda:2"})
     assert spreader.assign(cpu).visible_gpu is None and spreader.assign(pinned).visible_gpu is None
+    assert spreader.load == {"a": 1, "b": 1, "c": 1}  # the pinned run counts where it runs (cuda:2 = "c")
+    spreader.release(pinned)
+    spreader.release(cpu)
+    assert spreader.load == {"a": 1, "b": 1, "c": 0}
     assert GpuSpreader(["only"]).assign(jobs[0]).visible_gpu is None
 
 
@@ -401,7 +405,6 @@ def test_a_local_sweep_on_several_gpus_gives_each_run_the_least_busy_one(tmp_pat
 
 def test_the_ray_backend_gets_its_resources_per_run_as_numbers(tmp_path, monkeypatch):
     """What cmd_sweep hands run_ray (a list of GPUs there once made Ray refuse every sweep)."""
-    pytest.importorskip("ray")
     from mbexplore.analysis import sweep
 
     seen = {}

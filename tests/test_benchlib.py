@@ -89,10 +89,15 @@ def cleanup(tmp_path):
     yield
     pids = tmp_path / "pids.txt"
     for pid in map(int, pids.read_text().split() if pids.exists() else []):
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+        try:  # only if still ours: a finished child's pid may belong to another process by now
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"child.py" in cmdline or b"time.sleep(60)" in cmdline:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
 
 
 def _wait_ready(log: Path) -> None:
@@ -171,6 +176,24 @@ def test_mbrl_venv_python_takes_a_venv_as_ready_only_with_the_marker(tmp_path, m
     assert benchlib.mbrl_venv_python(args) == venv / "bin" / "python"
 
 
+@pytest.mark.parametrize("imports", [True, False])
+def test_a_venv_without_the_marker_is_ready_only_if_its_smoke_import_passes(tmp_path, monkeypatch, imports):
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    python = venv / "bin" / "python"
+    python.write_text(f"#!/bin/sh\nexit {0 if imports else 1}\n")  # a stand-in that passes or fails the import
+    python.chmod(0o755)
+    monkeypatch.setenv("MBRL_VENV", str(venv))
+    args = types.SimpleNamespace(mbrl_python=None, no_install=True)
+    if imports:
+        assert benchlib.mbrl_venv_python(args) == python
+        assert (venv / benchlib.MBRL_READY_MARKER).exists()
+    else:
+        with pytest.raises(SystemExit, match="no ready mbrl-lib venv"):
+            benchlib.mbrl_venv_python(args)
+        assert not (venv / benchlib.MBRL_READY_MARKER).exists()
+
+
 def test_mbrl_venv_python_uses_a_given_interpreter_as_it_is_and_refuses_a_missing_one(tmp_path):
     given = tmp_path / "python"
     given.write_text("")
@@ -230,6 +253,7 @@ def test_whole_experiment_passes_an_interrupt_on_to_the_sweep_and_a_second_one_k
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
     code = 130 if sweep_stops else -signal.SIGKILL
     assert json.loads(out.strip().splitlines()[-1]) == {"code": code, "interrupted": True}
     assert (tmp_path / "child.log").read_text().splitlines() == ["ready", "stopped" if sweep_stops else "ignored"]

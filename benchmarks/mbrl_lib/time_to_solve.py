@@ -182,7 +182,9 @@ def solve_one(args: argparse.Namespace, seed: int, root: Path) -> dict:
     start = time.perf_counter()
     proc = None
     try:
-        proc = benchlib.start_child(cmd, stdout=log, stderr=subprocess.STDOUT)
+        # In this script's process group, not a session of its own: started by time_to_solve.py this
+        # script leads a session, whose kill (benchlib.kill_child) then reaches the worker too.
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         while True:
             rows = read_returns(work_dir / "results.csv")
             result["episodes"] = len(rows)

@@ -20,6 +20,7 @@ Common to all three:
 from __future__ import annotations
 
 import math
+import os
 import re
 
 import mujoco
@@ -165,17 +166,18 @@ class SpecWalker2dEnv(Walker2dEnv):
         return obs, reward, terminated, False, info
 
     def extra_state(self) -> dict:
-        return {"model_file": WALKER_MODEL_FILE}
+        return {"model_file": os.path.basename(self.fullpath)}
 
     def load_extra_state(self, state: dict) -> None:
         # Checkpoints from before the model file was recorded ran on v5's model: a run goes on
         # in the physics it began in, or not at all.
         began_on = state.get("model_file", "walker2d_v5.xml")
-        if began_on != WALKER_MODEL_FILE:
+        simulating = os.path.basename(self.fullpath)
+        if began_on != simulating:
             raise RuntimeError(
                 f"this walker2d run began on gymnasium's {began_on} model and this mbexplore simulates "
-                f"{WALKER_MODEL_FILE} (the thesis's Walker2d-v2: right foot friction 0.9); finish it with the "
-                "mbexplore that started it, or start it again"
+                f"{simulating} ({WALKER_MODEL_FILE} is the thesis's Walker2d-v2: right foot friction 0.9); "
+                "finish it with the mbexplore that started it, or start it again"
             )
 
 
