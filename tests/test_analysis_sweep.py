@@ -416,6 +416,24 @@ def test_the_ray_backend_gets_its_resources_per_run_as_numbers(tmp_path, monkeyp
     assert isinstance(seen["gpus_per_run"], float) and isinstance(seen["cpus_per_run"], float)
 
 
+def test_a_run_another_process_starts_between_the_check_and_the_start_gets_a_sweeps_message(tmp_path, monkeypatch):
+    from mbexplore.analysis.sweep import execute_job
+    from mbexplore.runner import api
+
+    job = plan_sweep(["cartpole"], ["pets"], [0], tmp_path, preset="tiny", steps=210)[0]
+
+    def beaten_to_it(config, path, **kwargs):
+        Path(path).mkdir(parents=True, exist_ok=True)
+        (Path(path) / "config.yaml").write_text("task: cartpole\n")  # the other process's run
+        raise api.RunDirectoryError(f"{path} already holds an unfinished run; use --resume to continue it, "
+                                    "--overwrite to replace it, or another --out")
+
+    monkeypatch.setattr(api, "start_run", beaten_to_it)
+    with pytest.raises(api.RunDirectoryError, match=r"was started by another process meanwhile \(another sweep over "
+                                                    r"the same runs\?\); run this sweep again later to continue it"):
+        execute_job(job)
+
+
 def test_sweep_refuses_a_folder_with_stray_files(tmp_path, capsys):
     stray = tmp_path / "sweep" / "cartpole" / "pets" / "seed_0"
     stray.mkdir(parents=True)

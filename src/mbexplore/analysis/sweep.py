@@ -145,7 +145,7 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
     import torch
 
     from mbexplore.runner.allocator import keep_freed_memory
-    from mbexplore.runner.api import resume_run, start_run
+    from mbexplore.runner.api import RunDirectoryError, resume_run, start_run
 
     keep_freed_memory()
     torch.set_num_threads(max(1, int(job.threads)))
@@ -157,7 +157,15 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
         run = resume_run(directory.path, num_steps=job.num_steps)  # the run's own length, or the sweep's longer one
         outcome, resumed_at = "resumed", run.env_step
     else:
-        run = start_run(validate(job.config), directory.path)
+        try:
+            run = start_run(validate(job.config), directory.path)
+        except RunDirectoryError:
+            if not directory.config_path.is_file():
+                raise
+            # Made a run by another process since the check above (another sweep over the same
+            # runs?): train's hints (--resume, --overwrite, --out) do not apply to a sweep.
+            raise RunDirectoryError(f"{directory.path} was started by another process meanwhile (another sweep "
+                                    "over the same runs?); run this sweep again later to continue it") from None
         outcome, resumed_at = "started", 0
     summary = run.run(progress=False, until=job.until)  # gives the run directory's lock back, however it ends
     return {
