@@ -256,13 +256,19 @@ def stop_child(proc: subprocess.Popen, first_signal: int = signal.SIGTERM, grace
 
 
 def kill_child(proc: subprocess.Popen) -> None:
+    """SIGKILL a :func:`start_child` child and its process group (:func:`kill_group`), then reap it."""
+    kill_group(proc)
+    proc.wait()
+
+
+def kill_group(proc: subprocess.Popen) -> None:
     """SIGKILL a :func:`start_child` child and its process group: the processes it started
-    without a session of their own (a sweep's workers, the mbrl-lib script's worker)."""
+    without a session of their own (a sweep's workers, the mbrl-lib script's worker). Does not
+    wait, so a signal handler may call it."""
     try:
         os.killpg(proc.pid, signal.SIGKILL)  # the child leads its own process group
     except ProcessLookupError:
         pass
-    proc.wait()
 
 
 def append_results(title: str, info: dict, body: str, smoke: bool, notes: list[str] = (),

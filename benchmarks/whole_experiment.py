@@ -162,10 +162,7 @@ def run_sweep_timed(cmd: list[str], segments_path: Path | None,
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)  # the sweep's Ctrl-C: it stops its workers
         else:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its workers, now
-            except ProcessLookupError:
-                pass
+            benchlib.kill_group(proc)  # the sweep and its workers, now
 
     # An ignored signal stays ignored (SIGHUP under nohup).
     watched = [s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP) if signal.getsignal(s) is not signal.SIG_IGN]

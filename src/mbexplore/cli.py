@@ -55,9 +55,21 @@ def _version_line() -> str:
     return ", ".join(parts)
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: the versions are looked up only when asked for, not at every command's start."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="print mbexplore's version and those of torch, gymnasium and mujoco, then exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(_version_line())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mbexplore", description="Sample-efficient model-based RL: PETS with ensemble-disagreement exploration.")
-    parser.add_argument("--version", action="version", version=_version_line())
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     train = sub.add_parser("train", help="train an agent on a task", description="Train an agent on a task.")

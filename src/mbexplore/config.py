@@ -323,7 +323,7 @@ def load_config(
     known_tasks: list[str] | None = None,
 ) -> ExperimentConfig:
     """Assemble and validate a run configuration from its layers (see module docstring)."""
-    from mbexplore.tasks import canonical_task_name, get_task  # here: mbexplore.tasks imports this module
+    from mbexplore.tasks import TASKS, canonical_task_name, get_task  # here: mbexplore.tasks imports this module
 
     # "<task>:<variant>" trains on a reward variant of <task> (tasks.get_task) with <task>'s presets,
     # named by the variant's one spelling (velocity_4.0 -> velocity_4: one run directory per reward).
@@ -337,9 +337,8 @@ def load_config(
         raise ConfigError(f"unknown agent '{agent}' (allowed: {', '.join(AGENTS)})")
     presets = task_presets(base_task)
     if not presets:
-        shipped = sorted(p.name for p in (PRESET_ROOT / "tasks").iterdir() if task_presets(p.name))
         raise ConfigError(
-            f"no presets for task '{base_task}' (tasks with presets: {', '.join(shipped)}); "
+            f"no presets for task '{base_task}' (tasks with presets: {', '.join(sorted(TASKS))}); "
             "configure a task of your own with ExperimentConfig(task=...) directly"
         )
     if preset not in presets:
