@@ -88,8 +88,34 @@ def test_kept_elites_are_shifted_into_the_next_step_and_reset_clears_them():
     first = seen[0]
     assert first.shape[0] == opt.population_at(0) + 5
     torch.testing.assert_close(first[-5:, :-1], kept[:, 1:])
+    last = first[-5:, -1]  # the freed last step: drawn, inside the bounds, not one shared action
+    assert torch.all(last >= -1) and torch.all(last <= 1)
+    assert torch.unique(last[:, 0]).numel() == 5
     opt.reset()
     assert opt.kept_elites is None
+
+
+def test_carried_elites_last_step_is_drawn_from_the_initial_distribution():
+    """Pinneri et al.'s code and mbrl-lib's draw each carried elite's new last action from
+    the step's first distribution: around the warm start's last step, with the initial std
+    (a quarter of the range), clipped to the bounds."""
+    opt = ICEMOptimizer(num_iterations=2, population_size=4000, elite_ratio=0.5, alpha=0.1,
+                        lower_bound=-torch.ones(2), upper_bound=torch.ones(2), keep_elite_fraction=1.0)
+    seen = []
+
+    def objective(pop):
+        seen.append(pop.clone())
+        return -(pop**2).sum(dim=(1, 2))
+
+    opt.optimize(objective, torch.zeros(3, 2), _gen(4))
+    seen.clear()
+    warm_start = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.3, -0.2]])
+    opt.optimize(objective, warm_start, _gen(5))
+    last = seen[0][-opt.num_kept:, -1]  # (2000, 2); the mean joins only the last iteration
+    torch.testing.assert_close(last.mean(0), torch.tensor([0.3, -0.2]), atol=0.05, rtol=0)
+    # std 0.5, a little less where the clip at the bound near 0.3 + 1.4 std bites
+    assert torch.all(last.std(0) > 0.42) and torch.all(last.std(0) < 0.52)
+    assert torch.all(last.abs() <= 1) and (last.abs() == 1).any()
 
 
 def test_nan_candidates_never_win():

@@ -33,9 +33,17 @@ def test_normalized_data_is_standardized():
     norm.fit(data)
     z = norm.normalize(data).double()
     torch.testing.assert_close(z.mean(dim=0), torch.zeros(4, dtype=torch.float64), atol=1e-4, rtol=0)
-    torch.testing.assert_close(z.std(dim=0, unbiased=False), torch.ones(4, dtype=torch.float64), atol=1e-4, rtol=0)
+    torch.testing.assert_close(z.std(dim=0), torch.ones(4, dtype=torch.float64), atol=1e-4, rtol=0)
     # The statistics themselves are those of the data.
     torch.testing.assert_close(norm.mean[0], data.double().mean(0).float(), atol=1e-3, rtol=1e-5)
+
+
+def test_std_is_the_sample_std_as_in_mbrl_lib():
+    """The std divides by N - 1 (mbrl-lib's Normalizer takes torch's default std), not by N."""
+    norm = Normalizer(1)
+    norm.fit(torch.tensor([[0.0], [1.0], [2.0], [3.0]]))
+    assert norm.mean.item() == 1.5
+    torch.testing.assert_close(norm.std, torch.tensor([[(5.0 / 3.0) ** 0.5]]))  # population std: 1.118
 
 
 def test_unfitted_normalizer_is_identity():

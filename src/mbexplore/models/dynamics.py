@@ -270,11 +270,12 @@ class DynamicsModel(nn.Module):
                 particle, not B + 1.
             repeats: the rows come in consecutive groups of ``repeats`` identical
                 ``(obs, action)`` pairs (the planner's first model step: every
-                particle of a candidate starts from the current state). The members
-                then run once per group, not once per particle: B x N / repeats
-                member evaluations instead of N (or B x N with the disagreement).
-                What is computed is unchanged; each particle still gets its own
-                member and its own noise.
+                particle of a candidate starts from the current state). Where that
+                saves evaluations (with the disagreement, or when ``repeats`` > B)
+                the members run once per group, not once per particle: B x N /
+                repeats member evaluations instead of N (or B x N with the
+                disagreement); otherwise the rows run as usual. What is computed is
+                unchanged; each particle still gets its own member and its own noise.
 
         Returns:
             next_obs (N, O), and the disagreement (N,) or None.

@@ -319,9 +319,11 @@ class GaussianEnsemble(nn.Module):
     def gaussian_nll(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Gaussian negative log-likelihood (thesis eq. 2.5), summed over members.
 
-        x: (B, N, in); target: (B, N, out). Each member's loss is averaged over its
-        batch and target dims (up to the constant log 2 pi); when the bounds are
-        learned, PETS's 0.01 * (sum max - sum min) keeps them from drifting apart.
+        x: (B, N, in); target: (B, N, out). Each member's loss is
+        ``(mean - target)^2 / var + log var`` averaged over its batch and target
+        dims: twice the NLL without its constant log 2 pi, as mbrl-lib computes it
+        (so weight decay weighs against it as in the thesis's runs); when the bounds
+        are learned, PETS's 0.01 * (sum max - sum min) keeps them from drifting apart.
         """
         mean, logvar = self(x)
         inv_var = torch.exp(-logvar)

@@ -9,8 +9,8 @@ from torch import nn
 class Normalizer(nn.Module):
     """Standardizes vectors of width ``size``: ``(x - mean) / std``.
 
-    Statistics are recomputed from all training inputs before each model
-    training (as mbrl-lib does), in float64 so large buffers do not lose
+    Statistics (the mean and the sample standard deviation) are recomputed
+    from all training inputs before each model training (as mbrl-lib does), in float64 so large buffers do not lose
     precision; dims with (near) zero spread get std 1 so they pass unscaled.
     """
 
@@ -26,7 +26,8 @@ class Normalizer(nn.Module):
         """data: (N, size)."""
         data64 = data.to(torch.float64)
         mean = data64.mean(dim=0, keepdim=True)
-        std = data64.std(dim=0, keepdim=True, unbiased=False) if data.shape[0] > 1 else torch.ones_like(mean)
+        # The sample std (divided by N - 1), as mbrl-lib's Normalizer (torch's default std).
+        std = data64.std(dim=0, keepdim=True) if data.shape[0] > 1 else torch.ones_like(mean)
         std = torch.where(std < self.EPS, torch.ones_like(std), std)
         self.mean.copy_(mean.to(self.mean.dtype))
         self.std.copy_(std.to(self.std.dtype))

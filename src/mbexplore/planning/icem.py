@@ -8,8 +8,9 @@ paper's changes that cut the number of sampled sequences:
 * a decaying population: iteration ``i`` samples
   ``max(population_size * population_decay**-i, 2 * num_elites)`` sequences;
 * elites kept: a fraction ``keep_elite_fraction`` of the elites joins the next
-  iteration's candidates, and the final elites, shifted by one step, join the
-  first iteration of the next environment step (reset at episode starts);
+  iteration's candidates, and the final elites, shifted by one step (their new
+  last step drawn from the next step's initial distribution), join the first
+  iteration of the next environment step (reset at episode starts);
 * the distribution's mean itself is evaluated in the last iteration;
 * ``return_mean_elites=False`` executes the best sequence seen ("best action");
   the next step still starts from the shifted mean (the paper's Algorithm 1),
@@ -39,6 +40,10 @@ def colored_noise(
     can shift the whole plan one way (at ``beta = 2`` that part carries most
     of the power); the whole is divided by the exact expected standard
     deviation, not sequence by sequence, so ``beta = 0`` is white noise.
+    The ``colorednoise`` package (which Pinneri et al.'s code and mbrl-lib's
+    iCEM use) leaves the zero frequency out of that divisor, so its samples are
+    wider than unit variance: std ~1.15 at ``beta = 2``, ``H = 15``. At the same
+    initial variance, this iCEM searches a little narrower than theirs.
     """
     population, horizon, action_dim = shape
     if beta == 0 or horizon == 1:
@@ -107,8 +112,14 @@ class ICEMOptimizer(CEMOptimizer):
         best = mu.clone()
         carried = None
         if self.kept_elites is not None and self.num_kept > 0:
-            # Last step's elites, shifted by one step like the mean (its last step refilled).
-            carried = torch.cat([self.kept_elites[:, 1:], initial_mean[-1:].expand(self.kept_elites.shape[0], 1, -1)], 1)
+            # Last step's elites, shifted by one step like the mean. Each one's freed last
+            # step is a draw from this step's first distribution there (mean's last step,
+            # the initial std; clipped like every sample), as in Pinneri et al.'s code and
+            # mbrl-lib's, so the carried elites do not all end in the same action.
+            count, _, action_dim = self.kept_elites.shape
+            draw = torch.randn((count, 1, action_dim), generator=generator, device=mu.device, dtype=mu.dtype)
+            last = torch.clamp(initial_mean[-1:] + draw * var[-1:].sqrt(), self.lower_bound, self.upper_bound)
+            carried = torch.cat([self.kept_elites[:, 1:], last], 1)
         evaluated = 0
         elites = mu.unsqueeze(0)
         for i in range(self.num_iterations):

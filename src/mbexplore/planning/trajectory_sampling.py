@@ -73,8 +73,9 @@ class TrajectorySampler:
         alive = torch.ones(n, dtype=torch.bool, device=states.device)
         for t in range(horizon):
             action = actions[:, t]
-            # At t = 0 all particles of a candidate share state and action, so
-            # the model runs once per candidate (DynamicsModel.step, `repeats`).
+            # At t = 0 all particles of a candidate share state and action, so the
+            # model may run once per candidate where that saves evaluations
+            # (DynamicsModel.step, `repeats`).
             states, disagreement = self.model.step(
                 states, action, self.generator, assignment=assignment, with_disagreement=with_disagreement,
                 repeats=self.num_particles if t == 0 else 1,
