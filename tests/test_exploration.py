@@ -491,6 +491,31 @@ def test_uncertainty_log_columns_are_eq_3_4_on_the_named_data(tmp_path):
     assert float(last["epsilon"]) == pytest.approx(min(1.0, sigmas[-1] / max(sigmas)), rel=1e-9)
 
 
+def test_no_d_unc_is_collected_after_the_last_step_and_an_extended_run_collects_it_next(tmp_path):
+    """The last step still trains (the final checkpoint holds a model fit on all data), but pi_u's
+    trials there would only set an eps no action uses; extended, the run collects at its next training."""
+    from mbexplore.runner.api import resume_run, start_run
+
+    overrides = [*(o for o in SMALL if not o.startswith(("train.num_steps=", "train.freq_model"))),
+                 "train.num_steps=300", "train.freq_model_checkpoint=50",
+                 "exploration.adaptive_uncertainty_freq=false", "exploration.uncertainty_sample_freq=50"]
+    config = load_config("cartpole", "explore-random", preset="tiny", overrides=overrides)
+    run = start_run(config, tmp_path / "run")
+    run.run(progress=False)
+    directory = run.run_dir
+    rows = _rows(directory.path / "uncertainty.csv")
+    assert [(int(r["env_step"]), r["d_unc_refreshed"]) for r in rows] == [(200, "1"), (250, "1"), (300, "0")]
+    per_collection = config.exploration.num_uncertainty_trajectories * config.train.trial_length
+    assert run.uncertainty_env_steps == 2 * per_collection
+    assert (directory.path / "checkpoints" / "model_00000300.pt").exists()  # trained and saved at the end
+
+    extended = resume_run(directory.path, num_steps=400)
+    extended.run(progress=False)
+    rows = _rows(directory.path / "uncertainty.csv")
+    assert [(int(r["env_step"]), r["d_unc_refreshed"]) for r in rows][2:] == [(300, "0"), (350, "1"), (400, "0")]
+    assert extended.uncertainty_env_steps == 3 * per_collection
+
+
 @pytest.mark.slow
 def test_a_run_saved_before_pi_u_had_its_own_generator_resumes_exactly(tmp_path):
     """Checkpoints of explore-policy runs started when pi_u shared the planner's generator

@@ -345,7 +345,13 @@ class TrainingRun:
         trial = self._mean_disagreement(data["obs"][last], data["action"][last])
         refreshed = False
         if self.explores:
-            if self.sampling.due(self.env_step):
+            # Not after the run's last step: no action plans with the eps it would set, and
+            # pi_u's trials cost up to 3 x trial_length MPC steps (explore-policy on
+            # half-cheetah: 3,000). The training itself still runs there, so the last
+            # checkpoint holds a model fit on all the data (the thesis's cart-pole runs also
+            # trained at their step 3,000: their last episode ran past it). A run extended
+            # later collects at its next training, the interval having passed.
+            if self.sampling.due(self.env_step) and self.env_step < self.config.train.num_steps:
                 self.collect_uncertainty_data()
                 refreshed = True
                 # The next interval follows the eps in force when D_unc was
