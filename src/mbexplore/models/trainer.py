@@ -34,7 +34,7 @@ class FitResult:
     """What one model training did, for ``model_train.csv``."""
 
     epochs: int
-    train_loss: float  # mean per-member NLL over the last epoch's batches
+    train_loss: float  # mean per-member loss (2 x NLL without log 2 pi) over the last epoch's batches
     val_score: float  # mean over members of the MSE on the evaluation data, after restoring the best weights
     num_train: int
     num_val: int
