@@ -516,6 +516,18 @@ def test_no_d_unc_is_collected_after_the_last_step_and_an_extended_run_collects_
     assert extended.uncertainty_env_steps == 3 * per_collection
 
 
+def test_a_run_whose_only_training_is_its_last_step_still_collects_its_first_d_unc(tmp_path):
+    """num_steps = the random trial: the one training is the last step, and eq. 3.4 needs a D_unc."""
+    from mbexplore.runner.api import start_run
+
+    overrides = [*(o for o in SMALL if not o.startswith("train.num_steps=")), "train.num_steps=200"]
+    run = start_run(load_config("cartpole", "explore-random", preset="tiny", overrides=overrides), tmp_path / "run")
+    run.run(progress=False)
+    rows = _rows(tmp_path / "run" / "uncertainty.csv")
+    assert [(int(r["env_step"]), r["d_unc_refreshed"]) for r in rows] == [(200, "1")]
+    assert math.isfinite(float(rows[0]["model_uncertainty"]))
+
+
 @pytest.mark.slow
 def test_a_run_saved_before_pi_u_had_its_own_generator_resumes_exactly(tmp_path):
     """Checkpoints of explore-policy runs started when pi_u shared the planner's generator

@@ -114,8 +114,9 @@ class ICEMOptimizer(CEMOptimizer):
         if self.kept_elites is not None and self.num_kept > 0:
             # Last step's elites, shifted by one step like the mean. Each one's freed last
             # step is a draw from this step's first distribution there (mean's last step,
-            # the initial std; clipped like every sample), as in Pinneri et al.'s code and
-            # mbrl-lib's, so the carried elites do not all end in the same action.
+            # the initial std; clipped like every sample), as in Pinneri et al.'s code
+            # (mbrl-lib's draws it too, unclipped), so the carried elites do not all end
+            # in the same action.
             count, _, action_dim = self.kept_elites.shape
             draw = torch.randn((count, 1, action_dim), generator=generator, device=mu.device, dtype=mu.dtype)
             last = torch.clamp(initial_mean[-1:] + draw * var[-1:].sqrt(), self.lower_bound, self.upper_bound)

@@ -345,13 +345,16 @@ class TrainingRun:
         trial = self._mean_disagreement(data["obs"][last], data["action"][last])
         refreshed = False
         if self.explores:
-            # Not after the run's last step: no action plans with the eps it would set, and
-            # pi_u's trials cost up to 3 x trial_length MPC steps (explore-policy on
-            # half-cheetah: 3,000). The training itself still runs there, so the last
-            # checkpoint holds a model fit on all the data (the thesis's cart-pole runs also
-            # trained at their step 3,000: their last episode ran past it). A run extended
-            # later collects at its next training, the interval having passed.
-            if self.sampling.due(self.env_step) and self.env_step < self.config.train.num_steps:
+            # Not after the run's last step (unless there is no D_unc yet): no action of
+            # this run plans with the eps it would set, and pi_u's trials cost up to
+            # 3 x trial_length MPC steps (explore-policy on half-cheetah: 3,000). The
+            # training itself still runs there, so the last checkpoint holds a model fit
+            # on all the data (the thesis's cart-pole runs also trained at their step
+            # 3,000: their last episode ran past it). eps is still updated, on the D_unc
+            # held; a run extended later plans with that eps until its next training,
+            # which collects (the interval has passed).
+            last_step = self.env_step >= self.config.train.num_steps
+            if self.sampling.due(self.env_step) and (not last_step or self.d_unc is None):
                 self.collect_uncertainty_data()
                 refreshed = True
                 # The next interval follows the eps in force when D_unc was
