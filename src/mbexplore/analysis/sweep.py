@@ -109,25 +109,29 @@ class GpuSpreader:
     def __init__(self, gpus: list[str]):
         self.gpus = list(gpus)
         self.load = {gpu: 0 for gpu in gpus} if len(gpus) > 1 else {}
-        self._pinned: dict[str, str] = {}  # run_dir -> the GPU a run configured for cuda:N is using
+
+    def _pinned_gpu(self, job: SweepJob) -> str | None:
+        """The GPU a run configured for ``cuda:N`` runs on (it counts towards that GPU's load)."""
+        device = str(job.config.get("device", "auto"))
+        index = device.partition(":")[2]
+        if device.startswith("cuda:") and index.isdigit() and int(index) < len(self.gpus):
+            return self.gpus[int(index)]
+        return None
 
     def assign(self, job: SweepJob) -> SweepJob:
         if not self.load:
             return job
-        device = str(job.config.get("device", "auto"))
-        if device not in ("auto", "cuda"):
-            index = device.partition(":")[2]
-            if device.startswith("cuda:") and index.isdigit() and int(index) < len(self.gpus):
-                gpu = self.gpus[int(index)]  # it counts towards that GPU's load, where it runs
-                self.load[gpu] += 1
-                self._pinned[job.run_dir] = gpu
+        if str(job.config.get("device", "auto")) not in ("auto", "cuda"):
+            pinned = self._pinned_gpu(job)
+            if pinned is not None:
+                self.load[pinned] += 1
             return job
         gpu = min(self.load, key=lambda g: self.load[g])  # the first of the least busy
         self.load[gpu] += 1
         return dataclasses.replace(job, visible_gpu=gpu)
 
     def release(self, job: SweepJob) -> None:
-        gpu = job.visible_gpu if job.visible_gpu is not None else self._pinned.pop(job.run_dir, None)
+        gpu = job.visible_gpu if job.visible_gpu is not None else self._pinned_gpu(job)
         if gpu in self.load:
             self.load[gpu] -= 1
 

@@ -10,8 +10,9 @@ class Normalizer(nn.Module):
     """Standardizes vectors of width ``size``: ``(x - mean) / std``.
 
     Statistics (the mean and the sample standard deviation) are recomputed
-    from all training inputs before each model training (as mbrl-lib does), in float64 so large buffers do not lose
-    precision; dims with (near) zero spread get std 1 so they pass unscaled.
+    from all training inputs before each model training (as mbrl-lib does),
+    in float64 so large buffers do not lose precision; dims with (near) zero
+    spread get std 1 so they pass unscaled.
     """
 
     EPS = 1e-12
