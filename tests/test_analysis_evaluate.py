@@ -272,7 +272,7 @@ def test_uncertainty_bad_input(tmp_path, capsys, extra, fragment):
     assert main(["uncertainty", str(tmp_path / "none"), *extra]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0]
-    assert not (tmp_path / "none").exists()
+    assert list(tmp_path.iterdir()) == []  # no run folder, no _uncertainty_data beside it
 
 
 @pytest.fixture(scope="module")
@@ -430,6 +430,27 @@ def test_a_checkpoint_that_does_not_load_is_one_clear_error_before_anything_is_w
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot load the model checkpoint" in err[0] and "model_00000260.pt" in err[0], err
     assert not (bad / "evaluation.csv").exists()
+
+
+def test_evaluate_checks_every_checkpoint_before_any_episode(trained_run, tmp_path, capsys):
+    """--checkpoint all where a later checkpoint is cut short, and a second run after a good
+    one: the command fails on the broken file before any row of any run is written."""
+    run = tmp_path / "runs" / "cartpole" / "pets" / "seed_0"
+    shutil.copytree(trained_run, run)
+    (run / "evaluation.csv").unlink(missing_ok=True)
+    last = run / "checkpoints" / "model_00000260.pt"
+    whole = last.read_bytes()
+    last.write_bytes(whole[: len(whole) // 2])
+    assert main(["evaluate", str(run), "--checkpoint", "all", "--episodes", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot load the model checkpoint" in err[0] and "model_00000260.pt" in err[0], err
+    assert not (run / "evaluation.csv").exists()  # checkpoint 200 loads, but was not played either
+    good = tmp_path / "runs" / "cartpole" / "pets" / "seed_1"
+    shutil.copytree(trained_run, good)
+    (good / "evaluation.csv").unlink(missing_ok=True)
+    assert main(["evaluate", str(good), str(run), "--episodes", "1", "--quiet"]) == 2
+    capsys.readouterr()
+    assert not (good / "evaluation.csv").exists()
 
 
 def test_d_unc_of_an_exploration_run_saved_before_its_first_collection(trained_run, tmp_path, capsys):

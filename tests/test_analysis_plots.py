@@ -93,6 +93,8 @@ def test_epsilon_uncertainty_and_bar_figures(run_root, reference):
     assert eps.axes.get_ylabel() == "epsilon (eq. 3.2)"
     thesis = eps.curves[1]
     assert thesis.mean[0] == 1.0 and np.all((thesis.mean >= 0) & (thesis.mean <= 1))
+    # The thesis's eps after its k-th training (k from 0) at trial_length + k * freq_train_model.
+    np.testing.assert_array_equal(thesis.x[:3], [200, 250, 300])
 
     unc = figures["model_uncertainty"]
     assert [c.label for c in unc.curves] == ["pets", "explore-random"]

@@ -40,7 +40,8 @@ def test_local_sweep_runs_the_grid_and_a_second_call_skips_it(tmp_path):
     assert result.returncode == 0, result.stderr
     runs = [out / "cartpole" / "pets" / f"seed_{s}" for s in (0, 1)]
     for seed, run in enumerate(runs):
-        assert status(run) == {"status": "finished", "env_step": 210, "episodes": status(run)["episodes"]}
+        episodes = len((run / "results.csv").read_text().splitlines()) - 1  # rows after the header
+        assert status(run) == {"status": "finished", "env_step": 210, "episodes": episodes} and episodes > 0
         config = (run / "config.yaml").read_text()
         assert f"seed: {seed}\n" in config and "population_size: 20\n" in config and "num_steps: 210\n" in config
     assert "cartpole/pets/seed_0" in result.stdout and "2 finished" in result.stdout
@@ -242,7 +243,16 @@ def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, mo
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--cpus-per-run", "2"],
          "--cpus-per-run applies to --backend ray"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--refresh", "0"],
-         "--max-retries must be >= 0 and --refresh > 0"),
+         "--max-retries must be >= 0 and --refresh a number of seconds > 0 (got 3, 0.0)"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--refresh", "nan"],
+         "--refresh a number of seconds > 0 (got 3, nan)"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--refresh", "inf"],
+         "--refresh a number of seconds > 0 (got 3, inf)"),
+        # (checked before Ray is imported: these need no Ray)
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--cpus-per-run", "nan"],
+         "--cpus-per-run must be a number > 0 and --gpus-per-run one >= 0 (got nan, 0.0)"),
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--gpus-per-run", "inf"],
+         "--cpus-per-run must be a number > 0 and --gpus-per-run one >= 0 (got 1.0, inf)"),
     ],
 )
 def test_sweep_bad_input_starts_nothing(tmp_path, capsys, args, fragment):

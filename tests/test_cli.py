@@ -87,7 +87,11 @@ def test_version_names_mbexplore_and_the_libraries_a_bug_report_needs(cli):
     assert result.returncode == 0, result.stderr
     line = result.stdout.strip()
     assert line.startswith(f"mbexplore {declared}, torch {torch.__version__.split('+')[0]}")
-    assert mbexplore.__version__ == declared and "gymnasium " in line and "mujoco " in line
+    from importlib.metadata import version
+
+    # The test environment installs both (the [mujoco] extra), so their versions are named.
+    assert mbexplore.__version__ == declared
+    assert line.endswith(f", gymnasium {version('gymnasium')}, mujoco {version('mujoco')}"), line
 
 
 def test_tasks_lists_tasks_and_presets(cli):
@@ -189,7 +193,7 @@ def test_config_shows_what_train_would_run_with_its_options(cli, tmp_path):
 def test_an_out_that_cannot_be_created_is_one_line(cli, tmp_path):
     (tmp_path / "afile").write_text("x")
     for out, reason in [(tmp_path / "afile" / "run", "Not a directory"), (tmp_path / ("a" * 300), "File name too long")]:
-        result = cli("train", "cartpole", *TINY, "--steps", "50", "--out", str(out), cwd=tmp_path)
+        result = cli("train", "cartpole", *TINY, "--steps", "250", "--out", str(out), cwd=tmp_path)
         assert result.returncode == 2
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and f"cannot create the run directory {out}: {reason}" in lines[0], result.stderr

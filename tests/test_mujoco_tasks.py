@@ -408,6 +408,10 @@ def test_video_of_a_checkpoint(cli, trained_cheetah, tmp_path, monkeypatch):
         ("broken_checkpoint", "cannot load the model checkpoint"),
         ("checkpoint_word", "--checkpoint must be a step number or final, got 'latest'"),
         ("no_episodes", "--episodes must be at least 1, got 0"),
+        ("negative_seed", "--seed must be >= 0, got -1"),
+        ("out_without_suffix", "the file must end in .mp4"),
+        ("out_is_a_folder", "is a folder; name a file in it"),
+        ("out_under_a_file", "is a file, not a folder"),
     ],
 )
 def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragment):
@@ -426,15 +430,27 @@ def test_video_errors_are_one_line(cli, tmp_path, trained_cheetah, setup, fragme
         run, args = trained_cheetah, ["--checkpoint", "latest"]
     elif setup == "no_episodes":
         run, args = trained_cheetah, ["--episodes", "0"]
+    elif setup == "negative_seed":
+        run, args = trained_cheetah, ["--seed", "-1"]
+    elif setup == "out_without_suffix":
+        run, args = trained_cheetah, ["--out", str(tmp_path / "clip")]
+    elif setup == "out_is_a_folder":
+        (tmp_path / "clips.mp4").mkdir()
+        run, args = trained_cheetah, ["--out", str(tmp_path / "clips.mp4")]
+    elif setup == "out_under_a_file":
+        (tmp_path / "afile").write_text("")
+        run, args = trained_cheetah, ["--out", str(tmp_path / "afile" / "x.mp4")]
     elif setup == "broken_checkpoint":  # a copy cut short
         (run / "checkpoints").mkdir(parents=True)
         (run / "config.yaml").write_text((trained_cheetah / "config.yaml").read_text())
         whole = (trained_cheetah / "checkpoints" / "model_00000030.pt").read_bytes()
         (run / "checkpoints" / "model_00000030.pt").write_bytes(whole[: len(whole) // 2])
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     result = cli("video", str(run), *args, cwd=tmp_path)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], result.stderr
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing written
 
 
 class _FakeVideoEnv:

@@ -164,6 +164,6 @@ def test_the_cli_prints_the_precision_warning_as_one_line(monkeypatch, tmp_path,
     monkeypatch.setattr(build, "cpu_has_native_matmul", lambda p: False)
     monkeypatch.setattr(build, "_PRECISIONS_WARNED_ABOUT", set())
     assert main(["train", "cartpole", "--preset", "tiny", "--steps", "60", "--quiet", "--out", str(tmp_path / "run"),
-                 "planner.precision=bf16", "device=cpu"]) == 0
+                 "planner.precision=bf16", "device=cpu", "train.initial_exploration_steps=20"]) == 0
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mbexplore: warning: planner.precision=bf16 on this CPU is emulated"), lines

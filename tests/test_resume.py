@@ -411,6 +411,41 @@ def test_a_run_being_trained_is_neither_resumed_nor_replaced_by_another_process(
     assert json.loads((run_dir / "status.json").read_text())["env_step"] == 210
 
 
+def test_a_paused_run_object_cuts_the_rows_a_killed_resume_left_after_its_step(tmp_path):
+    """A run object paused at step 200 (its lock given back), then resumed by another process
+    that logged rows and died before its next save: the status still names step 200, so the
+    paused object may go on, but the dead trainer's rows are in no saved state and would be
+    logged twice. The paused object cuts them, as a resume does, and ends as the
+    uninterrupted run."""
+    from mbexplore.runner.api import resume_run, start_run
+
+    reference = tmp_path / "reference"
+    start_run(_tiny_config(), reference).run(progress=False)
+    run_dir = tmp_path / "run"
+    paused = start_run(_tiny_config(), run_dir)
+    paused.run(progress=False, until=200)
+    other = resume_run(run_dir)
+    last_episode = dict(_rows_with_all_columns(run_dir)[-1])
+    other.results.append(last_episode)  # an episode the other trainer logged, then it was killed
+    other.model_log.append(dict(_model_rows_with_all_columns(run_dir)[-1]))
+    other.close()
+    assert json.loads((run_dir / "status.json").read_text())["env_step"] == 200
+    paused.run(progress=False)
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "finished"
+    assert _rows(run_dir) == _rows(reference)
+    assert _model_rows(run_dir) == _model_rows(reference)
+
+
+def _rows_with_all_columns(run: Path) -> list[dict]:
+    with open(run / "results.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _model_rows_with_all_columns(run: Path) -> list[dict]:
+    with open(run / "model_train.csv") as f:
+        return list(csv.DictReader(f))
+
+
 def test_a_run_object_interrupted_inside_a_step_is_refused_and_the_run_resumes_exactly(tmp_path):
     """Ctrl-C in a Python session lands inside a step (planning, a model training): that object's
     state may be half updated, so run() again is refused with what to do; resume_run continues
@@ -573,3 +608,32 @@ def test_resuming_a_finished_run_without_more_steps_leaves_it_finished(tmp_path)
     longer = resume_run(run_dir, num_steps=config.train.num_steps + 20)
     assert directory.status()["status"] == "running"
     longer.close()
+
+
+def test_a_model_based_run_that_ends_inside_its_random_trial_warns(tmp_path):
+    """It would act at random throughout and never train: said once, as a warning (a smoke
+    run may want exactly that); a random-agent run of the same length says nothing."""
+    import warnings
+
+    from mbexplore.config import MbexploreWarning, load_config
+    from mbexplore.runner.api import start_run
+
+    config = load_config("cartpole", "pets", preset="tiny", overrides=[*TINY_OVERRIDES[1:], "train.num_steps=150"])
+    with pytest.warns(MbexploreWarning, match=r"train.num_steps=150 ends inside the random trial of 200 steps: "
+                                              r"this pets run acts at random throughout and never trains a model"):
+        start_run(config, tmp_path / "pets").close()
+    random_agent = load_config("cartpole", "random", preset="tiny", overrides=[*TINY_OVERRIDES[1:], "train.num_steps=150"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MbexploreWarning)
+        start_run(random_agent, tmp_path / "random").close()
+
+
+def test_a_run_too_long_for_the_memory_is_one_config_error_and_writes_nothing(tmp_path):
+    from mbexplore.config import ConfigError, load_config
+    from mbexplore.runner.api import start_run
+
+    config = load_config("cartpole", "pets", preset="tiny", overrides=[*TINY_OVERRIDES[1:], "train.num_steps=10000000000000"])
+    with pytest.raises(ConfigError, match=r"train.num_steps=10000000000000: a replay buffer of that many transitions "
+                                          r"does not fit in this machine's memory"):
+        start_run(config, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

@@ -222,7 +222,7 @@ def cmd_train(args) -> int:
         first = f" (first at step {summary.first_best_step})" if summary.first_best_step is not None else ""
         print(
             f"finished {summary.run_dir}: {summary.env_steps} training steps "
-            f"({run.config.train.random_steps} of them the random trial) and "
+            f"({min(run.config.train.random_steps, summary.env_steps)} of them the random trial) and "
             f"{summary.env_steps + run.uncertainty_env_steps} environment interactions in all "
             f"({run.uncertainty_env_steps} collecting D_unc), {summary.episodes} episodes, "
             f"best return {summary.best_return:.1f}{first}, last {summary.last_return:.1f}, "

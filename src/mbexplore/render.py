@@ -140,6 +140,10 @@ def make_video(
     run_dir = Path(run_dir)
     if episodes < 1:
         raise VideoError(f"--episodes must be at least 1, got {episodes}")
+    if seed < 0:
+        raise VideoError(f"--seed must be >= 0, got {seed}")
+    if out is not None:
+        _check_out_path(Path(out))
     if not (run_dir / "config.yaml").is_file():
         raise VideoError(f"{run_dir} is not a run directory (no config.yaml)")
     try:
@@ -181,6 +185,23 @@ def make_video(
     finally:
         env.close()
     return out_path, returns
+
+
+VIDEO_SUFFIXES = (".mp4",)
+"""What ``--out`` may end in: the mp4 writer that imageio-ffmpeg provides."""
+
+
+def _check_out_path(out_path: Path) -> None:
+    """Refuse an ``--out`` that cannot be written, before anything is loaded or planned."""
+    if out_path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise VideoError(f"--out {out_path}: the file must end in {', '.join(VIDEO_SUFFIXES)}")
+    if out_path.is_dir():
+        raise VideoError(f"--out {out_path} is a folder; name a file in it, e.g. {out_path / 'episode.mp4'}")
+    for parent in out_path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise VideoError(f"--out {out_path}: {parent} is a file, not a folder")
+            break
 
 
 def _write_episodes(imageio, env, agent, out_path: Path, episodes: int, seed: int) -> list[float]:

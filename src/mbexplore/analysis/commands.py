@@ -161,14 +161,15 @@ def cmd_sweep(args) -> int:
         else:
             if args.workers is not None:
                 raise AnalysisError("--workers applies to --backend local (Ray places runs by --cpus-per-run and --gpus-per-run)")
-            sweep.import_ray(private=not args.address)
             cpus = 1.0 if args.cpus_per_run is None else args.cpus_per_run
             gpus = 0.0 if args.gpus_per_run is None else args.gpus_per_run
-            if cpus <= 0 or gpus < 0:
-                raise AnalysisError(f"--cpus-per-run must be > 0 and --gpus-per-run >= 0 (got {cpus}, {gpus})")
+            if not (math.isfinite(cpus) and math.isfinite(gpus)) or cpus <= 0 or gpus < 0:
+                raise AnalysisError(f"--cpus-per-run must be a number > 0 and --gpus-per-run one >= 0 (got {cpus}, {gpus})")
+            sweep.import_ray(private=not args.address)
             threads = max(1, int(cpus))
-        if args.max_retries < 0 or args.refresh <= 0:
-            raise AnalysisError("--max-retries must be >= 0 and --refresh > 0")
+        if args.max_retries < 0 or not math.isfinite(args.refresh) or args.refresh <= 0:
+            raise AnalysisError(f"--max-retries must be >= 0 and --refresh a number of seconds > 0 "
+                                f"(got {args.max_retries}, {args.refresh})")
         warn = lambda line: print(f"mbexplore: warning: {line}", file=sys.stderr)  # noqa: E731
         jobs = sweep.plan_sweep(tasks, agents, seeds, args.out, preset=args.preset, steps=args.steps,
                                 overrides=overrides, threads=threads, until=args.until, warn=warn)

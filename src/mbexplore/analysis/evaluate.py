@@ -256,7 +256,12 @@ def plan_evaluation(
         task.make_env().close()  # an environment that cannot be built (a missing extra) fails here, not midway
     except (RuntimeError, ConfigError) as err:
         raise AnalysisError(f"{run.path}: {err}") from None
-    return EvaluationPlan(run, config, task, select_checkpoints(run, checkpoint), resolve_variants(task, variants), where)
+    checkpoints, chosen_variants = select_checkpoints(run, checkpoint), resolve_variants(task, variants)
+    # Every checkpoint is loaded once here, so a broken one (a copy cut short) stops the
+    # command before any episode is played or any row written, not after the good ones.
+    for _, path in checkpoints:
+        load_checkpoint_model(config, task, path, where)
+    return EvaluationPlan(run, config, task, checkpoints, chosen_variants, where)
 
 
 def already_evaluated(rows: list[dict], episodes: int, seed: int) -> set[tuple[int, str]]:

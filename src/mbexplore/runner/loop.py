@@ -19,13 +19,14 @@ exactly the numbers the uninterrupted run would have produced.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from mbexplore.config import EXPLORATION_AGENTS, ExperimentConfig
+from mbexplore.config import EXPLORATION_AGENTS, ConfigError, ExperimentConfig, MbexploreWarning
 from mbexplore.data import ReplayBuffer
 from mbexplore.exploration import (
     EpsilonSchedule,
@@ -67,6 +68,18 @@ class RunInterrupted(RuntimeError):
     """A run object whose step an exception interrupted is asked to go on (resume the run instead)."""
 
 
+def warn_if_run_never_trains(config: ExperimentConfig) -> None:
+    """A :class:`MbexploreWarning` for a model-based run that ends inside its random trial:
+    it acts at random throughout and never trains a model (no snapshot to evaluate)."""
+    train = config.train
+    # (num_steps = random_steps still trains once: the first training is at the trial's last step.)
+    if config.agent != "random" and train.num_steps < train.random_steps:
+        warnings.warn(MbexploreWarning(
+            f"train.num_steps={train.num_steps} ends inside the random trial of {train.random_steps} steps: "
+            f"this {config.agent} run acts at random throughout and never trains a model "
+            f"(give train.num_steps >= {train.random_steps})"), stacklevel=3)
+
+
 class TrainingRun:
     """All state of one training run, built from a validated config.
 
@@ -85,6 +98,7 @@ class TrainingRun:
         self.lock: RunLock | None = None
         self.task = task or get_task(config.task, config.train.trial_length)
         self.device = resolve_device(config.device)
+        warn_if_run_never_trains(config)
         # Child i of a SeedSequence depends only on (seed, i): a stream added at the
         # end leaves the others, and every earlier run's numbers, as they were.
         streams = np.random.SeedSequence(config.seed).spawn(8)
@@ -133,7 +147,13 @@ class TrainingRun:
         self.uncertainty_env_steps = 0
         self.model_uncertainty = float("nan")
         capacity = config.train.num_steps
-        self.buffer = ReplayBuffer(capacity, self.task.obs_dim, self.task.action_dim)
+        try:
+            self.buffer = ReplayBuffer(capacity, self.task.obs_dim, self.task.action_dim)
+        except MemoryError:
+            raise ConfigError(
+                f"train.num_steps={capacity}: a replay buffer of that many transitions does not fit in this "
+                "machine's memory (it holds every step of the run); give fewer steps"
+            ) from None
 
         self.results = run_dir.csv_log("results.csv", RESULTS_COLUMNS)
         self.model_log = run_dir.csv_log("model_train.csv", MODEL_TRAIN_COLUMNS)
@@ -183,6 +203,17 @@ class TrainingRun:
                 f"{self.run_dir.path} was saved at step {saved_step} by another process since this run "
                 f"object saved or loaded step {own_step}; resume it again (mbexplore.resume_run)"
             )
+        # Another process may have resumed the run meanwhile and been killed before its next
+        # save: the rows it logged after this object's step are on the disk but in no saved
+        # state, and this object will log those episodes again. Cut them, as a resume does.
+        self._cut_logs_to_own_rows()
+
+    def _cut_logs_to_own_rows(self) -> None:
+        """Cut each log back to the rows this object counts (the state it would save)."""
+        for log, rows in ((self.results, self.episode), (self.model_log, self.model_trainings),
+                          (self.uncertainty_log, self.model_trainings)):
+            if log.path.exists() and len(log.rows()) != rows:
+                log.truncate(rows)
 
     def __enter__(self) -> "TrainingRun":
         return self
