@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 import torch
@@ -36,7 +37,7 @@ TINY = ["--preset", "tiny", "--quiet"]
          "train.num_steps is set twice, as 'train.num_steps=9' and 'train.num_steps=20'; --steps N is"),
         (["train", "cartpole", "--device", "cpu", "device=auto"], "device is set twice, as 'device=cpu' and 'device=auto'"),
         (["train", "cartpole", "planner.horizon=5", "planner.horizon=6"], "planner.horizon is set twice"),
-        (["train", "--resume"], "--resume needs a run directory: mbexplore train --resume RUN_DIR"),
+        (["train", "--resume"], "run is not a run directory (no config.yaml)"),  # --resume --out DIR (added below)
         (["train", "cartpole", "planner.horizon=3", "--resume"], "overrides cannot be combined with --resume"),
         (["train", "cartpole", "--resume", "planner.horizon=3"],
          "overrides cannot be combined with --resume: a resumed run keeps its config.yaml ('planner.horizon=3' "
@@ -54,6 +55,20 @@ def test_bad_input_exits_nonzero_with_one_line_and_no_run_dir(cli, tmp_path, arg
     assert len(lines) == 1, result.stderr
     assert fragment in lines[0]
     assert not out.exists() and not (tmp_path / "runs").exists()
+
+
+def test_resume_takes_the_run_directory_from_its_argument_or_out(cli, tmp_path):
+    bare = cli("train", "--resume", cwd=tmp_path)
+    assert bare.returncode == 2
+    assert bare.stderr.strip().splitlines() == [
+        "mbexplore: error: --resume needs a run directory: mbexplore train --resume RUN_DIR"]
+    run = tmp_path / "run"
+    paused = cli("train", "cartpole", *TINY, "--steps", "210", "--until", "205", "--out", str(run), cwd=tmp_path)
+    assert paused.returncode == 0, paused.stderr
+    resumed = cli("train", "--resume", "--out", str(run), "--quiet", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    status = json.loads((run / "status.json").read_text())
+    assert (status["status"], status["env_step"]) == ("finished", 210)
 
 
 def test_misspelled_key_in_yaml_file(cli, tmp_path):

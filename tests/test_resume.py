@@ -286,6 +286,28 @@ def test_a_run_of_another_device_is_refused_on_resume_with_one_line_and_left_as_
         resume_run(run_dir)
 
 
+def test_a_run_on_a_gpu_index_this_machine_lacks_names_the_devices_it_may_use(tmp_path, monkeypatch):
+    """A cuda:1 run resumed where torch sees one GPU: --device is refused with --resume (the
+    config.yaml decides), so the line says which devices config.yaml may name instead."""
+    import torch
+
+    from mbexplore.runner.api import RunDirectoryError, resume_run, start_run
+    from mbexplore.runner.run_dir import RunDirectory
+
+    run_dir = tmp_path / "run"
+    start_run(_tiny_config(), run_dir).run(progress=False, until=200)
+    directory = RunDirectory(run_dir)
+    directory.config_path.write_text(directory.config_path.read_text().replace("device: cpu", "device: cuda:1"))
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.name != ".lock"}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(RunDirectoryError, match=r"trains on 'cuda:1' \(its config.yaml\), but torch sees 1 CUDA device "
+                                                r"here; .* set its config.yaml's device to one of cuda, cuda:0"):
+        resume_run(run_dir)
+    assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.name != ".lock"} == before
+    assert directory.trainer() is None
+
+
 def test_an_overwrite_whose_delete_is_interrupted_leaves_no_half_deleted_run(tmp_path, monkeypatch):
     import shutil
 

@@ -177,8 +177,10 @@ def cmd_train(args) -> int:
                              "config.yaml (allowed with it: --steps, --until, --threads, --quiet)")
             if isinstance(args.resume, str):
                 path = Path(args.resume)
+            elif args.out is not None:  # --resume --out DIR: the folder the run went to
+                path = Path(args.out)
             elif task is not None:
-                path = Path(args.out) if args.out else default_run_dir(_config_from_args(args, task, []))
+                path = default_run_dir(_config_from_args(args, task, []))
             else:
                 return _fail("--resume needs a run directory: mbexplore train --resume RUN_DIR")
             directory = RunDirectory(path)

@@ -133,6 +133,15 @@ def resume_run(run_dir: str | Path, *, task: Task | None = None, num_steps: int 
                 f"{directory.path} trains on '{config.device}' (its config.yaml) and its checkpointed random "
                 "streams are that device's; resume it on a machine where torch sees a CUDA device (here: none)"
             )
+        index = config.device.partition(":")[2]
+        if config.device.startswith("cuda") and index.isdigit() and int(index) >= torch.cuda.device_count():
+            # Any CUDA device continues the run's streams; only the index is this machine's.
+            count = torch.cuda.device_count()
+            raise RunDirectoryError(
+                f"{directory.path} trains on '{config.device}' (its config.yaml), but torch sees {count} CUDA "
+                f"device{'s' * (count != 1)} here; to go on on another GPU, set its config.yaml's device to one of "
+                f"cuda, {', '.join(f'cuda:{i}' for i in range(count))} and resume again"
+            )
         if num_steps is not None and num_steps != config.train.num_steps:
             if num_steps < config.train.num_steps:
                 raise RunDirectoryError(
