@@ -52,6 +52,7 @@ SEGMENTS_FILE = "whole_experiment_segments.json"
 HEARTBEAT_S = 30.0
 THESIS_HOURS = 50.0  # issue 6: the thesis's code, this experiment, the 2-core development CPU
 TARGET_SPEEDUP = 20.0
+THESIS_STEPS_AFTER_TRIAL = 3000  # the thesis's cart-pole runs: 3,000 steps after the random trial
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -238,9 +239,11 @@ def main(argv=None) -> int:
             shutil.rmtree(root.parent, ignore_errors=True)
     speedup = args.thesis_hours * 3600.0 / wall_s
     agents = {a for a in args.agents.split(",") if a}
-    steps = args.steps if args.steps is not None else load_config(TASK, "pets", preset=args.preset).train.num_steps
+    train = load_config(TASK, "pets", preset=args.preset).train
+    steps = args.steps if args.steps is not None else train.num_steps
+    # The thesis's 3,000 steps came after its random trial; our num_steps counts the trial too.
     whole = (agents >= {"pets", "explore-random", "explore-policy"} and len([x for x in args.seeds.split(",") if x]) >= 3
-             and steps >= 3000)
+             and steps >= train.random_steps + THESIS_STEPS_AFTER_TRIAL)
     met = ("met" if speedup >= TARGET_SPEEDUP else "not met") if whole else "n/a: not the whole experiment"
     body = (f"The cart-pole experiment as one sweep: `{' '.join(cmd[3:])}`\n\n"
             f"Wall time {wall_s:.0f} s ({wall_s / 3600:.2f} h"

@@ -174,7 +174,8 @@ def cmd_train(args) -> int:
             ] if given]
             if ignored:
                 return _fail(f"{', '.join(ignored)} cannot be combined with --resume: a resumed run keeps its "
-                             "config.yaml (allowed with it: --steps, --until, --threads, --quiet)")
+                             "config.yaml (allowed with it: --steps, --until, --threads, --quiet; the run's folder "
+                             "as RUN_DIR, as --out DIR, or as TASK [--agent A] [--seed N])")
             if isinstance(args.resume, str):
                 path = Path(args.resume)
             elif args.out is not None:  # --resume --out DIR: the folder the run went to
