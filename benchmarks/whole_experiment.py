@@ -239,7 +239,8 @@ def main(argv=None) -> int:
             shutil.rmtree(root.parent, ignore_errors=True)
     speedup = args.thesis_hours * 3600.0 / wall_s
     agents = {a for a in args.agents.split(",") if a}
-    train = load_config(TASK, "pets", preset=args.preset).train
+    # The sweep's own overrides may set the trial (train.trial_length, train.initial_exploration_steps).
+    train = load_config(TASK, "pets", preset=args.preset, overrides=list(args.override)).train
     steps = args.steps if args.steps is not None else train.num_steps
     # The thesis's 3,000 steps came after its random trial; our num_steps counts the trial too.
     whole = (agents >= {"pets", "explore-random", "explore-policy"} and len([x for x in args.seeds.split(",") if x]) >= 3

@@ -453,6 +453,23 @@ def test_evaluate_checks_every_checkpoint_before_any_episode(trained_run, tmp_pa
     assert not (good / "evaluation.csv").exists()
 
 
+def test_skip_done_does_not_load_the_checkpoints_it_skips(trained_run, tmp_path, capsys):
+    """A checkpoint evaluated already and cut short since: --skip-done leaves it alone (and
+    succeeds); without it the command is refused before any episode, evaluation.csv as it was."""
+    run = tmp_path / "runs" / "cartpole" / "pets" / "seed_0"
+    shutil.copytree(trained_run, run)
+    (run / "evaluation.csv").unlink(missing_ok=True)
+    assert main(["evaluate", str(run), "--checkpoint", "all", "--episodes", "1", "--quiet", *FAST_PLANNER]) == 0
+    evaluated = (run / "evaluation.csv").read_bytes()
+    last = run / "checkpoints" / "model_00000260.pt"
+    last.write_bytes(last.read_bytes()[:100])
+    assert main(["evaluate", str(run), "--checkpoint", "all", "--episodes", "1", "--skip-done", "--quiet",
+                 *FAST_PLANNER]) == 0
+    assert main(["evaluate", str(run), "--checkpoint", "all", "--episodes", "1", "--quiet", *FAST_PLANNER]) == 2
+    assert "model_00000260.pt" in capsys.readouterr().err
+    assert (run / "evaluation.csv").read_bytes() == evaluated
+
+
 def test_d_unc_of_an_exploration_run_saved_before_its_first_collection(trained_run, tmp_path, capsys):
     # An explore run's state before its first training holds no D_unc yet (a PETS run's state stands in).
     source = tmp_path / "runs" / "cartpole" / "explore-random" / "seed_0"

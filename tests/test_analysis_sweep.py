@@ -214,6 +214,18 @@ def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, mo
     assert _rows_without_wall_time(run) == _rows_without_wall_time(reference)
 
 
+def test_a_sweep_of_runs_ending_inside_their_random_trial_says_so_once_per_task_and_agent(tmp_path):
+    from mbexplore.analysis.sweep import plan_sweep
+
+    told = []
+    plan_sweep(["cartpole"], ["pets", "explore-random", "random"], [0, 1, 2], tmp_path, preset="tiny", steps=150,
+               warn=told.append)
+    reason = ("train.num_steps=150 ends inside the random trial of 200 steps: this {} run acts at random "
+              "throughout and never trains a model (give train.num_steps >= 200)")
+    assert told == [f"cartpole/pets: {reason.format('pets')}",
+                    f"cartpole/explore-random: {reason.format('explore-random')}"]
+
+
 @pytest.mark.parametrize(
     ("args", "fragment"),
     [
@@ -249,6 +261,8 @@ def test_a_ray_run_whose_worker_dies_is_retried_from_its_checkpoint(tmp_path, mo
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--refresh", "inf"],
          "--refresh a number of seconds > 0 (got 3, inf)"),
         # (checked before Ray is imported: these need no Ray)
+        (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--refresh", "nan"],
+         "--refresh a number of seconds > 0 (got 3, nan)"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--cpus-per-run", "nan"],
          "--cpus-per-run must be a number > 0 and --gpus-per-run one >= 0 (got nan, 0.0)"),
         (["--tasks", "cartpole", "--agents", "pets", "--seeds", "0", "--backend", "ray", "--gpus-per-run", "inf"],

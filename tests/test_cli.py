@@ -39,6 +39,8 @@ TINY = ["--preset", "tiny", "--quiet"]
         (["train", "cartpole", "planner.horizon=5", "planner.horizon=6"], "planner.horizon is set twice"),
         (["train", "--resume"], "run is not a run directory (no config.yaml)"),  # --resume --out DIR (added below)
         (["train", "cartpole", "planner.horizon=3", "--resume"], "overrides cannot be combined with --resume"),
+        (["train", "cartpole", "--resume", "--agent", "explore-random"],  # with --out, which names the folder
+         "TASK, --agent cannot be combined with --resume"),
         (["train", "cartpole", "--resume", "planner.horizon=3"],
          "overrides cannot be combined with --resume: a resumed run keeps its config.yaml ('planner.horizon=3' "
          "was read as --resume's RUN_DIR)"),

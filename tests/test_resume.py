@@ -447,20 +447,15 @@ def test_a_paused_run_object_cuts_the_rows_a_killed_resume_left_after_its_step(t
     paused = start_run(_tiny_config(), run_dir)
     paused.run(progress=False, until=200)
     other = resume_run(run_dir)
-    last_episode = dict(_rows_with_all_columns(run_dir)[-1])
-    other.results.append(last_episode)  # an episode the other trainer logged, then it was killed
-    other.model_log.append(dict(_model_rows_with_all_columns(run_dir)[-1]))
+    other.model_log.append(dict(_model_rows_with_all_columns(run_dir)[-1]))  # a training it logged
     other.close()
+    with open(run_dir / "results.csv", "a") as f:
+        f.write("231,7,")  # and the start of an episode's row it was writing when it was killed
     assert json.loads((run_dir / "status.json").read_text())["env_step"] == 200
     paused.run(progress=False)
     assert json.loads((run_dir / "status.json").read_text())["status"] == "finished"
     assert _rows(run_dir) == _rows(reference)
     assert _model_rows(run_dir) == _model_rows(reference)
-
-
-def _rows_with_all_columns(run: Path) -> list[dict]:
-    with open(run / "results.csv") as f:
-        return list(csv.DictReader(f))
 
 
 def _model_rows_with_all_columns(run: Path) -> list[dict]:
@@ -650,12 +645,13 @@ def test_a_model_based_run_that_ends_inside_its_random_trial_warns(tmp_path):
         start_run(random_agent, tmp_path / "random").close()
 
 
-def test_a_run_too_long_for_the_memory_is_one_config_error_and_writes_nothing(tmp_path):
+@pytest.mark.parametrize("steps", [10**13, 10**18])  # numpy: MemoryError; "array is too big" (ValueError)
+def test_a_run_too_long_for_the_memory_is_one_config_error_and_writes_nothing(tmp_path, steps):
     from mbexplore.config import ConfigError, load_config
     from mbexplore.runner.api import start_run
 
-    config = load_config("cartpole", "pets", preset="tiny", overrides=[*TINY_OVERRIDES[1:], "train.num_steps=10000000000000"])
-    with pytest.raises(ConfigError, match=r"train.num_steps=10000000000000: a replay buffer of that many transitions "
+    config = load_config("cartpole", "pets", preset="tiny", overrides=[*TINY_OVERRIDES[1:], f"train.num_steps={steps}"])
+    with pytest.raises(ConfigError, match=rf"train.num_steps={steps}: a replay buffer of that many transitions "
                                           r"does not fit in this machine's memory"):
         start_run(config, tmp_path / "run")
     assert not (tmp_path / "run").exists()

@@ -164,10 +164,12 @@ def cmd_train(args) -> int:
                              + (f" ('{args.resume}' was read as --resume's RUN_DIR)" if swallowed else ""))
             # A resumed run keeps its config.yaml: options that would shape a new run
             # are refused rather than silently ignored.
+            # With the folder named (RUN_DIR or --out), TASK, --agent and --seed would name another.
+            named = isinstance(args.resume, str) or args.out is not None
             ignored = [name for name, given in [
-                ("TASK", isinstance(args.resume, str) and task is not None),
-                ("--agent", isinstance(args.resume, str) and args.agent != "pets"),
-                ("--seed", isinstance(args.resume, str) and args.seed is not None),
+                ("TASK", named and task is not None),
+                ("--agent", named and args.agent != "pets"),
+                ("--seed", named and args.seed is not None),
                 ("--preset", args.preset != "thesis"), ("--config", args.config_file is not None),
                 ("--device", args.device is not None), ("--overwrite", args.overwrite),
                 ("--out", isinstance(args.resume, str) and args.out is not None),

@@ -65,6 +65,22 @@ class MbexploreWarning(UserWarning):
     one ``mbexplore: warning: ...`` line."""
 
 
+class RunNeverTrainsWarning(MbexploreWarning):
+    """A model-based run that ends inside its random trial (a sweep says so once, not per run)."""
+
+
+def never_trains_message(config: ExperimentConfig) -> str | None:
+    """Why a model-based run would never train a model, or None: it ends inside its random
+    trial, so it acts at random throughout and leaves no snapshot to evaluate."""
+    train = config.train
+    # (num_steps = random_steps still trains once: the first training is at the trial's last step.)
+    if config.agent == "random" or train.num_steps >= train.random_steps:
+        return None
+    return (f"train.num_steps={train.num_steps} ends inside the random trial of {train.random_steps} steps: "
+            f"this {config.agent} run acts at random throughout and never trains a model "
+            f"(give train.num_steps >= {train.random_steps})")
+
+
 class _Section(BaseModel):
     # inf / nan are no learning rate, bound or weight: refused where they enter.
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)

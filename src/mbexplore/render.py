@@ -142,7 +142,7 @@ def make_video(
         raise VideoError(f"--episodes must be at least 1, got {episodes}")
     if seed < 0:
         raise VideoError(f"--seed must be >= 0, got {seed}")
-    if out is not None:
+    if out:  # (None or "": the default path below)
         _check_out_path(Path(out))
     if not (run_dir / "config.yaml").is_file():
         raise VideoError(f"{run_dir} is not a run directory (no config.yaml)")

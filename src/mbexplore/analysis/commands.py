@@ -75,7 +75,7 @@ def _reference(args):
 
 def cmd_evaluate(args) -> int:
     """Checkpoint returns planning with PETS (no exploration) -> evaluation.csv in each run."""
-    from mbexplore.analysis.evaluate import evaluate_run, plan_evaluation
+    from mbexplore.analysis.evaluate import check_checkpoints_load, evaluate_run, plan_evaluation
 
     try:
         paths, overrides = _split_overrides(args.items)
@@ -88,6 +88,8 @@ def cmd_evaluate(args) -> int:
         for run in runs:  # evaluation.csv goes into the run: checked before hours of episodes
             _check_writable_location(run.path, "RUN_DIR")
         plans = [plan_evaluation(run, args.checkpoint, args.variants or [], overrides, args.device) for run in runs]
+        for plan in plans:  # every checkpoint to be played loads, in every run, before any episode
+            check_checkpoints_load(plan, args.episodes, args.seed, args.skip_done)
         for plan in plans:
             evaluate_run(plan, args.episodes, args.seed, report=lambda line: _say(args, line),
                          skip_done=args.skip_done)
@@ -145,6 +147,9 @@ def cmd_sweep(args) -> int:
             raise AnalysisError(f"unexpected argument '{stray[0]}' (overrides are key=value, e.g. planner.horizon=20)")
         seeds = sweep.parse_seeds(seed_items)
         _check_writable_location(Path(args.out), "--out")  # one line now, not one failure per run later
+        if args.max_retries < 0 or not math.isfinite(args.refresh) or args.refresh <= 0:
+            raise AnalysisError(f"--max-retries must be >= 0 and --refresh a number of seconds > 0 "
+                                f"(got {args.max_retries}, {args.refresh})")
         if args.backend == "local":
             for flag, value in (("--address", args.address), ("--gpus-per-run", args.gpus_per_run),
                                 ("--cpus-per-run", args.cpus_per_run)):
@@ -167,9 +172,6 @@ def cmd_sweep(args) -> int:
                 raise AnalysisError(f"--cpus-per-run must be a number > 0 and --gpus-per-run one >= 0 (got {cpus}, {gpus})")
             sweep.import_ray(private=not args.address)
             threads = max(1, int(cpus))
-        if args.max_retries < 0 or not math.isfinite(args.refresh) or args.refresh <= 0:
-            raise AnalysisError(f"--max-retries must be >= 0 and --refresh a number of seconds > 0 "
-                                f"(got {args.max_retries}, {args.refresh})")
         warn = lambda line: print(f"mbexplore: warning: {line}", file=sys.stderr)  # noqa: E731
         jobs = sweep.plan_sweep(tasks, agents, seeds, args.out, preset=args.preset, steps=args.steps,
                                 overrides=overrides, threads=threads, until=args.until, warn=warn)

@@ -256,12 +256,29 @@ def plan_evaluation(
         task.make_env().close()  # an environment that cannot be built (a missing extra) fails here, not midway
     except (RuntimeError, ConfigError) as err:
         raise AnalysisError(f"{run.path}: {err}") from None
-    checkpoints, chosen_variants = select_checkpoints(run, checkpoint), resolve_variants(task, variants)
-    # Every checkpoint is loaded once here, so a broken one (a copy cut short) stops the
-    # command before any episode is played or any row written, not after the good ones.
-    for _, path in checkpoints:
-        load_checkpoint_model(config, task, path, where)
-    return EvaluationPlan(run, config, task, checkpoints, chosen_variants, where)
+    return EvaluationPlan(run, config, task, select_checkpoints(run, checkpoint), resolve_variants(task, variants), where)
+
+
+def pending_work(plan: EvaluationPlan, episodes: int, seed: int, skip_done: bool) -> list[tuple[int, Path, list[str]]]:
+    """``(step, checkpoint path, variants to play)`` of each checkpoint with something to play:
+    all of ``plan``'s, less the pairs ``evaluation.csv`` holds already when ``skip_done``
+    (:func:`already_evaluated`)."""
+    path = plan.run.path / "evaluation.csv"
+    done = already_evaluated(read_csv(path, EVALUATION_COLUMNS), episodes, seed) if skip_done else set()
+    work = []
+    for step, checkpoint_path in plan.checkpoints:
+        todo = [variant for variant in plan.variants if (step, variant) not in done]
+        if todo:
+            work.append((step, checkpoint_path, todo))
+    return work
+
+
+def check_checkpoints_load(plan: EvaluationPlan, episodes: int, seed: int, skip_done: bool) -> None:
+    """Load every checkpoint that :func:`evaluate_run` will play (AnalysisError naming the first
+    that does not load), so a broken one (a copy cut short) stops the command before any
+    episode is played or any row written, not after the good ones."""
+    for _, checkpoint_path, _ in pending_work(plan, episodes, seed, skip_done):
+        load_checkpoint_model(plan.config, plan.task, checkpoint_path, plan.device)
 
 
 def already_evaluated(rows: list[dict], episodes: int, seed: int) -> set[tuple[int, str]]:
@@ -294,10 +311,10 @@ def evaluate_run(
     with other planner overrides apart: those would be kept as they are.
     """
     path = plan.run.path / "evaluation.csv"
-    done = already_evaluated(read_csv(path, EVALUATION_COLUMNS), episodes, seed) if skip_done else set()
+    work = {step: (checkpoint_path, todo) for step, checkpoint_path, todo in pending_work(plan, episodes, seed, skip_done)}
     all_new = []
-    for step, checkpoint_path in plan.checkpoints:
-        todo = [variant for variant in plan.variants if (step, variant) not in done]
+    for step, _ in plan.checkpoints:
+        checkpoint_path, todo = work.get(step, (None, []))
         if len(todo) < len(plan.variants) and report is not None:
             skipped = [variant for variant in plan.variants if variant not in todo]
             report(f"{plan.run.label} checkpoint {step} {', '.join(skipped)}: already in evaluation.csv, skipped")

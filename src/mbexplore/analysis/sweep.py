@@ -34,13 +34,15 @@ import pickle
 import signal
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 from mbexplore.analysis.runs import AnalysisError
-from mbexplore.config import AGENTS, ConfigError, ExperimentConfig, load_config, load_run_config, validate
+from mbexplore.config import (AGENTS, ConfigError, ExperimentConfig, RunNeverTrainsWarning, load_config, load_run_config,
+                              never_trains_message, validate)
 from mbexplore.runner.run_dir import RunDirectory
 
 RAY_INSTALL_HINT = "--backend ray needs Ray, which is not installed: pip install 'mbexplore[ray]' (or pip install 'ray>=2.40')"
@@ -153,6 +155,8 @@ def execute_job(job: SweepJob) -> dict[str, Any]:
 
     keep_freed_memory()
     torch.set_num_threads(max(1, int(job.threads)))
+    # plan_sweep told the user once; a worker would repeat it per run, in Python's two-line form.
+    warnings.filterwarnings("ignore", category=RunNeverTrainsWarning)
     directory = RunDirectory(job.run_dir)
     if reached_stop(directory, job):
         status = directory.status()
@@ -262,6 +266,7 @@ def plan_sweep(
     _require_folder(root, "--out")
     extra = ([f"train.num_steps={steps}"] if steps is not None else []) + list(overrides)
     jobs = []
+    short_runs_told: set[str] = set()
     for task in dict.fromkeys(tasks):
         for agent in dict.fromkeys(agents):
             for seed in dict.fromkeys(seeds):
@@ -275,6 +280,10 @@ def plan_sweep(
                     _require_folder(folder, "a run path")
                 job_config = _check_existing(run_dir, config, warn)
                 jobs.append(SweepJob(task, agent, seed, str(run_dir), job_config, threads, until))
+                reason = never_trains_message(validate(job_config))
+                if reason is not None and warn is not None and reason not in short_runs_told:
+                    short_runs_told.add(reason)  # once per task and agent here; the runs themselves keep quiet
+                    warn(f"{task}/{agent}: {reason}")
     return jobs
 
 

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mbexplore.config import EXPLORATION_AGENTS, ConfigError, ExperimentConfig, MbexploreWarning
+from mbexplore.config import (EXPLORATION_AGENTS, ConfigError, ExperimentConfig, RunNeverTrainsWarning,
+                              never_trains_message)
 from mbexplore.data import ReplayBuffer
 from mbexplore.exploration import (
     EpsilonSchedule,
@@ -69,15 +70,10 @@ class RunInterrupted(RuntimeError):
 
 
 def warn_if_run_never_trains(config: ExperimentConfig) -> None:
-    """A :class:`MbexploreWarning` for a model-based run that ends inside its random trial:
-    it acts at random throughout and never trains a model (no snapshot to evaluate)."""
-    train = config.train
-    # (num_steps = random_steps still trains once: the first training is at the trial's last step.)
-    if config.agent != "random" and train.num_steps < train.random_steps:
-        warnings.warn(MbexploreWarning(
-            f"train.num_steps={train.num_steps} ends inside the random trial of {train.random_steps} steps: "
-            f"this {config.agent} run acts at random throughout and never trains a model "
-            f"(give train.num_steps >= {train.random_steps})"), stacklevel=3)
+    """A :class:`RunNeverTrainsWarning` where :func:`never_trains_message` has a reason."""
+    message = never_trains_message(config)
+    if message is not None:
+        warnings.warn(RunNeverTrainsWarning(message), stacklevel=3)
 
 
 class TrainingRun:
@@ -149,7 +145,7 @@ class TrainingRun:
         capacity = config.train.num_steps
         try:
             self.buffer = ReplayBuffer(capacity, self.task.obs_dim, self.task.action_dim)
-        except MemoryError:
+        except (MemoryError, ValueError, OverflowError):  # numpy: MemoryError, or "array is too big"
             raise ConfigError(
                 f"train.num_steps={capacity}: a replay buffer of that many transitions does not fit in this "
                 "machine's memory (it holds every step of the run); give fewer steps"
@@ -204,16 +200,17 @@ class TrainingRun:
                 f"object saved or loaded step {own_step}; resume it again (mbexplore.resume_run)"
             )
         # Another process may have resumed the run meanwhile and been killed before its next
-        # save: the rows it logged after this object's step are on the disk but in no saved
-        # state, and this object will log those episodes again. Cut them, as a resume does.
-        self._cut_logs_to_own_rows()
-
-    def _cut_logs_to_own_rows(self) -> None:
-        """Cut each log back to the rows this object counts (the state it would save)."""
-        for log, rows in ((self.results, self.episode), (self.model_log, self.model_trainings),
-                          (self.uncertainty_log, self.model_trainings)):
-            if log.path.exists() and len(log.rows()) != rows:
-                log.truncate(rows)
+        # save: the rows it logged after this object's step (a half-written last line too)
+        # are on the disk but in no saved state, and this object will log those episodes
+        # again. Cut them, as a resume does.
+        try:
+            for log, rows in ((self.results, self.episode), (self.model_log, self.model_trainings),
+                              (self.uncertainty_log, self.model_trainings)):
+                if log.path.exists():
+                    log.truncate(rows)
+        except BaseException:
+            self.close()  # run() has not begun: nothing else gives the lock back
+            raise
 
     def __enter__(self) -> "TrainingRun":
         return self
