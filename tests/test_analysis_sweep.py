@@ -218,12 +218,12 @@ def test_a_sweep_of_runs_ending_inside_their_random_trial_says_so_once_per_task_
     from mbexplore.analysis.sweep import plan_sweep
 
     told = []
-    plan_sweep(["cartpole"], ["pets", "explore-random", "random"], [0, 1, 2], tmp_path, preset="tiny", steps=150,
-               warn=told.append)
-    reason = ("train.num_steps=150 ends inside the random trial of 200 steps: this {} run acts at random "
-              "throughout and never trains a model (give train.num_steps >= 200)")
-    assert told == [f"cartpole/pets: {reason.format('pets')}",
-                    f"cartpole/explore-random: {reason.format('explore-random')}"]
+    plan_sweep(["cartpole", "reacher"], ["pets", "explore-random", "random"], [0, 1, 2], tmp_path, preset="tiny",
+               steps=10, overrides=["train.trial_length=20"], warn=told.append)
+    reason = ("train.num_steps=10 ends inside the random trial of 20 steps: this {} run acts at random "
+              "throughout and never trains a model (give train.num_steps >= 20)")
+    assert told == [f"{task}/{agent}: {reason.format(agent)}"
+                    for task in ("cartpole", "reacher") for agent in ("pets", "explore-random")]
 
 
 @pytest.mark.parametrize(

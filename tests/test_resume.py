@@ -629,20 +629,25 @@ def test_resuming_a_finished_run_without_more_steps_leaves_it_finished(tmp_path)
 
 def test_a_model_based_run_that_ends_inside_its_random_trial_warns(tmp_path):
     """It would act at random throughout and never train: said once, as a warning (a smoke
-    run may want exactly that); a random-agent run of the same length says nothing."""
+    run may want exactly that); a random-agent run of the same length, and a model-based run
+    as long as its trial (it trains once, at the trial's last step), say nothing."""
     import warnings
 
-    from mbexplore.config import MbexploreWarning, load_config
+    from mbexplore.config import RunNeverTrainsWarning, load_config
     from mbexplore.runner.api import start_run
 
-    config = load_config("cartpole", "pets", preset="tiny", overrides=[*TINY_OVERRIDES[1:], "train.num_steps=150"])
-    with pytest.warns(MbexploreWarning, match=r"train.num_steps=150 ends inside the random trial of 200 steps: "
-                                              r"this pets run acts at random throughout and never trains a model"):
-        start_run(config, tmp_path / "pets").close()
-    random_agent = load_config("cartpole", "random", preset="tiny", overrides=[*TINY_OVERRIDES[1:], "train.num_steps=150"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", MbexploreWarning)
-        start_run(random_agent, tmp_path / "random").close()
+    def warnings_of(agent: str, steps: int) -> list[str]:
+        config = load_config("cartpole", agent, preset="tiny", overrides=[*TINY_OVERRIDES[1:], f"train.num_steps={steps}"])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            start_run(config, tmp_path / f"{agent}-{steps}").close()
+        return [str(w.message) for w in caught if issubclass(w.category, RunNeverTrainsWarning)]
+
+    assert warnings_of("pets", 150) == [
+        "train.num_steps=150 ends inside the random trial of 200 steps: this pets run acts at random "
+        "throughout and never trains a model (give train.num_steps >= 200)"]
+    assert warnings_of("random", 150) == []
+    assert warnings_of("pets", 200) == []
 
 
 @pytest.mark.parametrize("steps", [10**13, 10**18])  # numpy: MemoryError; "array is too big" (ValueError)

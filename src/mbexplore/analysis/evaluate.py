@@ -311,10 +311,10 @@ def evaluate_run(
     with other planner overrides apart: those would be kept as they are.
     """
     path = plan.run.path / "evaluation.csv"
-    work = {step: (checkpoint_path, todo) for step, checkpoint_path, todo in pending_work(plan, episodes, seed, skip_done)}
+    to_play = {step: todo for step, _, todo in pending_work(plan, episodes, seed, skip_done)}
     all_new = []
-    for step, _ in plan.checkpoints:
-        checkpoint_path, todo = work.get(step, (None, []))
+    for step, checkpoint_path in plan.checkpoints:
+        todo = to_play.get(step, [])
         if len(todo) < len(plan.variants) and report is not None:
             skipped = [variant for variant in plan.variants if variant not in todo]
             report(f"{plan.run.label} checkpoint {step} {', '.join(skipped)}: already in evaluation.csv, skipped")

@@ -266,7 +266,7 @@ def plan_sweep(
     _require_folder(root, "--out")
     extra = ([f"train.num_steps={steps}"] if steps is not None else []) + list(overrides)
     jobs = []
-    short_runs_told: set[str] = set()
+    short_runs_told: set[tuple[str, str]] = set()  # (task, agent)
     for task in dict.fromkeys(tasks):
         for agent in dict.fromkeys(agents):
             for seed in dict.fromkeys(seeds):
@@ -281,8 +281,8 @@ def plan_sweep(
                 job_config = _check_existing(run_dir, config, warn)
                 jobs.append(SweepJob(task, agent, seed, str(run_dir), job_config, threads, until))
                 reason = never_trains_message(validate(job_config))
-                if reason is not None and warn is not None and reason not in short_runs_told:
-                    short_runs_told.add(reason)  # once per task and agent here; the runs themselves keep quiet
+                if reason is not None and warn is not None and (task, agent) not in short_runs_told:
+                    short_runs_told.add((task, agent))  # once per task and agent here; the runs themselves keep quiet
                     warn(f"{task}/{agent}: {reason}")
     return jobs
 

@@ -204,13 +204,16 @@ class TrainingRun:
         # are on the disk but in no saved state, and this object will log those episodes
         # again. Cut them, as a resume does.
         try:
-            for log, rows in ((self.results, self.episode), (self.model_log, self.model_trainings),
-                              (self.uncertainty_log, self.model_trainings)):
-                if log.path.exists():
-                    log.truncate(rows)
+            self._cut_logs_to_own_rows()
         except BaseException:
             self.close()  # run() has not begun: nothing else gives the lock back
             raise
+
+    def _cut_logs_to_own_rows(self) -> None:
+        """Cut each log back to the rows this object's state counts (RuntimeError if it holds fewer)."""
+        self.results.truncate(self.episode)
+        self.model_log.truncate(self.model_trainings)
+        self.uncertainty_log.truncate(self.model_trainings)
 
     def __enter__(self) -> "TrainingRun":
         return self
@@ -591,9 +594,7 @@ class TrainingRun:
         self._start = time.perf_counter()
         self.state_saved_at_step = self.env_step
         # Rows logged after this checkpoint will be produced again.
-        self.results.truncate(self.episode)
-        self.model_log.truncate(self.model_trainings)
-        self.uncertainty_log.truncate(self.model_trainings)
+        self._cut_logs_to_own_rows()
         return True
 
 
