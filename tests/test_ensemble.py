@@ -188,10 +188,12 @@ def test_workspace_forward_equals_the_plain_one_across_shapes(dtype):
             assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("kernel", ["torch", "auto"])
 @pytest.mark.parametrize("activation", ["silu", "relu", "tanh", "elu"])
-def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation):
+def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation, kernel):
     """The bf16 planning copy with its biases inside the matmuls gives the plain bf16 copy's
-    outputs to within bf16 rounding, for every activation and for a members subset."""
+    outputs to within bf16 rounding, for every activation and for a members subset; with
+    torch's kernels and with whatever ``auto`` picks here (the AMX layer where it builds)."""
     import copy
 
     from mbexplore.models.ensemble import FOLD_INPUT_ALIGN, FoldedBiasEnsemble, ForwardWorkspace
@@ -201,7 +203,9 @@ def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation):
     with torch.no_grad():
         for i, layer in enumerate([*ensemble.hidden, ensemble.head]):
             layer.bias.normal_(std=0.5, generator=torch.Generator().manual_seed(20 + i))
-    folded = FoldedBiasEnsemble(ensemble, torch.bfloat16)
+    folded = FoldedBiasEnsemble(ensemble, torch.bfloat16, kernel)
+    if kernel == "torch":
+        assert not folded.uses_amx_kernel
     plain_bf16 = copy.deepcopy(ensemble).to(torch.bfloat16)
     # Widths: inputs + ones rounded up to the alignment; the head keeps its 2 x out outputs.
     assert FOLD_INPUT_ALIGN == 8
@@ -220,7 +224,11 @@ def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation):
         # point of the fp32 accumulation, so a few bf16 ulps at most.
         scale = ref_mean.float().abs().amax().item()
         torch.testing.assert_close(mean.float(), ref_mean.float(), rtol=0, atol=0.03 * scale)
-        torch.testing.assert_close(logvar.float(), ref_logvar.float(), rtol=0, atol=0.06)
+        # The clamp runs in bf16 on raw log-variances near -8, where one ulp is 0.0625: the
+        # AMX layer, which rounds once after the activation where the plain copy rounds before
+        # and after it, may move a raw value by that one ulp.
+        atol = 0.07 if folded.uses_amx_kernel else 0.06
+        torch.testing.assert_close(logvar.float(), ref_logvar.float(), rtol=0, atol=atol)
         # And no farther from the fp32 ensemble than the plain bf16 copy is.
         folded_error = (mean.float() - exact_mean).abs().mean()
         plain_error = (ref_mean.float() - exact_mean).abs().mean()

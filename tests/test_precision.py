@@ -58,7 +58,8 @@ def test_bf16_cartpole_run_solves_the_task(cli, tmp_path):
     out = tmp_path / "run"
     # 800 steps, not the tiny preset's 600: bf16 rounding sends the run down
     # another trajectory than fp32's, and on seed 0 its first 200-return
-    # episode ends at step 641 (fp32: within 600, tests/test_learning.py).
+    # episode has ended at step 537 to 641, by the CPU, the thread count and
+    # planner.kernel (AMX layer: 548; fp32: within 600, tests/test_learning.py).
     result = cli("train", "cartpole", "--preset", "tiny", "--quiet", "device=cpu", "planner.precision=bf16",
                  "--steps", "800", "--out", str(out))
     assert result.returncode == 0, result.stderr

@@ -160,6 +160,9 @@ class PlannerConfig(_Section):
     precision: Literal["fp32", "bf16", "fp16"] = Field(
         "fp32", description="dtype of the model forward in planning; states and returns stay fp32"
     )
+    kernel: Literal["auto", "torch"] = Field(
+        "auto", description="bf16 on a CPU with AMX: auto = fused native hidden layers where they build, torch = never"
+    )
 
 
 class TrainConfig(_Section):

@@ -85,6 +85,7 @@ class DynamicsModel(nn.Module):
         # the matmuls (FoldedBiasEnsemble); states and returns stay fp32. The
         # copy is not a submodule, so it is neither trained nor checkpointed.
         self.planning_dtype = torch.float32
+        self.planning_kernel = "auto"
         self._planning_copy: list[FoldedBiasEnsemble] = []
         self._planning_workspace = ForwardWorkspace()
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
@@ -99,9 +100,11 @@ class DynamicsModel(nn.Module):
         # parent module's (torch runs submodules' post hooks, not their load_state_dict).
         self.register_load_state_dict_post_hook(_refresh_after_load)
 
-    def set_planning_dtype(self, dtype: torch.dtype) -> None:
-        """Plan in ``dtype`` (torch.float32 or torch.bfloat16 / float16)."""
+    def set_planning_dtype(self, dtype: torch.dtype, kernel: str = "auto") -> None:
+        """Plan in ``dtype`` (torch.float32 or torch.bfloat16 / float16); ``kernel`` is
+        ``planner.kernel`` (see :class:`~mbexplore.models.ensemble.FoldedBiasEnsemble`)."""
         self.planning_dtype = dtype
+        self.planning_kernel = kernel
         self.weights_changed()
 
     def weights_changed(self) -> None:
@@ -111,7 +114,7 @@ class DynamicsModel(nn.Module):
         self._planning_copy.clear()
         if self.planning_dtype != torch.float32:
             with torch.no_grad():
-                self._planning_copy.append(FoldedBiasEnsemble(self.ensemble, self.planning_dtype))
+                self._planning_copy.append(FoldedBiasEnsemble(self.ensemble, self.planning_dtype, self.planning_kernel))
 
     def _apply(self, fn, recurse: bool = True):
         # .to(device), .cuda(), .double(), ... move or cast the ensemble; the planning

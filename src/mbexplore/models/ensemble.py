@@ -17,6 +17,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mbexplore.models import kernels
+
+PLANNING_KERNELS = ("auto", "torch")
+"""``planner.kernel``: "auto" runs bf16 CPU planning's hidden layers in the native AMX
+kernel where it can be built (:class:`FoldedBiasEnsemble`); "torch" never does."""
+
 ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 _INPLACE = {
     nn.SiLU: lambda h: F.silu(h, inplace=True),
@@ -371,15 +377,28 @@ class FoldedBiasEnsemble:
     of after it, so the outputs agree with the unfolded copy to the dtype's rounding,
     not bit for bit. Rebuilt after every training (``DynamicsModel.weights_changed``).
 
+    With ``kernel="auto"``, bf16 on a CPU with AMX runs each hidden layer as the fused
+    native kernel of :mod:`mbexplore.models.kernels` (matmul and SiLU / ReLU in one
+    pass, the activation taken on the fp32 sums before one rounding to bf16) where it
+    can be built here; ``kernel="torch"`` always runs torch's ``bmm`` and activation.
+    :attr:`uses_amx_kernel` says which.
+
     Args:
         ensemble: the trained fp32 ensemble.
         dtype: the planning dtype (torch.bfloat16 or torch.float16).
+        kernel: "auto" or "torch" (``planner.kernel``).
     """
 
-    def __init__(self, ensemble: GaussianEnsemble, dtype: torch.dtype):
+    def __init__(self, ensemble: GaussianEnsemble, dtype: torch.dtype, kernel: str = "auto"):
+        if kernel not in PLANNING_KERNELS:
+            raise ValueError(f"unknown planning kernel '{kernel}' (allowed: {', '.join(PLANNING_KERNELS)})")
         self.in_size, self.out_size, self.ensemble_size = ensemble.in_size, ensemble.out_size, ensemble.ensemble_size
         self.dtype = dtype
         layers = [*ensemble.hidden, ensemble.head]
+        activation = next((name for name, cls in ACTIVATIONS.items() if type(ensemble.activation) is cls), None)
+        self.uses_amx_kernel = (kernel == "auto" and dtype == torch.bfloat16 and ensemble.head.weight.device.type == "cpu"
+                                and activation in kernels.ACTIVATION_CODES and kernels.amx_bf16_status().available)
+        self._kernel_activation = activation
         self.weights: list[torch.Tensor] = []  # (B, K, M) per layer
         self.ones_columns: list[int] = []  # where each hidden layer's output keeps its ones
         width = ensemble.in_size
@@ -389,6 +408,8 @@ class FoldedBiasEnsemble:
                 outputs = weight.shape[-1]
                 is_head = i == len(layers) - 1
                 rows = _aligned(width + 1, FOLD_INPUT_ALIGN if i == 0 else FOLD_ALIGN)
+                if self.uses_amx_kernel and rows > 32:
+                    rows = _aligned(rows)  # the kernel's k: below 32 or a multiple of it
                 folded = torch.zeros(weight.shape[0], rows, outputs if is_head else _aligned(outputs + 1),
                                      dtype=weight.dtype, device=weight.device)
                 folded[:, :width, :outputs] = weight
@@ -401,6 +422,8 @@ class FoldedBiasEnsemble:
             self.max_logvar = ensemble.max_logvar.detach().to(dtype)
         self._activate = _INPLACE.get(type(ensemble.activation), ensemble.activation)
         self._block_weights = MemberBlockWeights()  # the weights never change: no version
+        # The hidden layers' weights in the kernel's tile layout, (B, k/32, n/16, 16, 16, 2) each.
+        self._packed = [kernels.pack_weight(w) for w in self.weights[:-1]] if self.uses_amx_kernel else []
 
     @property
     def widest_layer(self) -> int:
@@ -420,6 +443,8 @@ class FoldedBiasEnsemble:
         self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`forward` without the log-variance clamp (see :meth:`GaussianEnsemble.forward_unclamped`)."""
+        if self.uses_amx_kernel:
+            return self._kernel_forward_unclamped(x, members, workspace)
         batch, rows = x.shape[0], x.shape[1]
         blocks = thread_balanced_blocks(batch, rows) if x.device.type == "cpu" else 1
         weights = self._block_weights.get(self.weights, members, blocks)
@@ -438,6 +463,34 @@ class FoldedBiasEnsemble:
             h = self._activate(torch.bmm(h, weight, out=out))
             h[..., ones] = 1.0
         out = torch.bmm(h, weights[-1])
+        if blocks > 1:
+            out = out.view(batch, rows, out.shape[-1])
+        return out[..., : self.out_size], out[..., self.out_size :]
+
+    def _kernel_forward_unclamped(
+        self, x: torch.Tensor, members: torch.Tensor | None, workspace: ForwardWorkspace | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward_unclamped` with the hidden layers in the AMX kernel: x (B', N, in) -> (B', N, out) x 2.
+
+        The kernel shares its rows among the threads itself, so only the output head
+        (a plain ``bmm``) is cut into row blocks. An input broadcast over the members
+        (the exploration planner's all-member forward) is padded and read once.
+        """
+        batch, rows = x.shape[0], x.shape[1]
+        padding = self.weights[0].shape[1] - self.in_size
+        if batch > 1 and x.stride(0) == 0:
+            h = F.pad(x[0].to(self.dtype), (0, padding), value=1.0).unsqueeze(0).expand(batch, -1, -1)
+        else:
+            h = F.pad(x.to(self.dtype), (0, padding), value=1.0)
+        packed = self._packed if members is None else [p[members] for p in self._packed]
+        buffers = workspace.pair(batch * rows * self.widest_layer, self.dtype, x.device) if workspace else None
+        for i, (weight, ones) in enumerate(zip(self.weights[:-1], self.ones_columns)):
+            width = weight.shape[-1]
+            out = None if buffers is None else buffers[i % 2][: batch * rows * width].view(batch, rows, width)
+            h = kernels.amx_bf16_layer(h, packed[i], width, self._kernel_activation, ones, out=out)
+        blocks = thread_balanced_blocks(batch, rows)
+        head = self._block_weights.get(self.weights[-1:], members, blocks)[0]
+        out = torch.bmm(h.view(batch * blocks, rows // blocks, h.shape[-1]), head)
         if blocks > 1:
             out = out.view(batch, rows, out.shape[-1])
         return out[..., : self.out_size], out[..., self.out_size :]

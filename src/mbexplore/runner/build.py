@@ -144,7 +144,7 @@ def build_mpc_agent(
     p = config.planner
     device = model.delta_mask.device
     warn_if_precision_is_slow(p.precision, device)
-    model.set_planning_dtype(PLANNING_DTYPES[p.precision])
+    model.set_planning_dtype(PLANNING_DTYPES[p.precision], p.kernel)
     sampler = TrajectorySampler(
         model,
         reward_fn or task.reward_fn,

@@ -1,0 +1,171 @@
+"""Optional native kernels for planning, compiled on first use and cached.
+
+:func:`amx_bf16_layer` is the one kernel so far: a bf16 hidden layer (matmul and
+activation fused, see ``amx_bf16_layer.c``) for CPUs with AMX-BF16 and AVX512-BF16.
+It is compiled with the system C compiler (``$CC``, else ``cc``) into
+``$MBEXPLORE_CACHE_DIR`` (default ``~/.cache/mbexplore``) the first time a process
+asks for it, and loaded with ctypes. Where any part is missing (another CPU or OS,
+no compiler, the kernel refused by the OS), :func:`amx_bf16_status` says why and
+planning runs torch's kernels instead, which compute the same layer.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("amx_bf16_layer.c")
+CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-fopenmp", "-mavx512f", "-mavx512bw", "-mavx512vl",
+          "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
+"""-fopenmp: the kernel's threads come from libgomp, the OpenMP runtime torch's CPU
+wheels load under the same soname, so both share one pool of already-running threads."""
+
+REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")
+ACTIVATION_CODES = {"none": 0, "silu": 1, "relu": 2}
+
+
+@dataclass(frozen=True)
+class KernelStatus:
+    """Whether the kernel can run in this process; ``reason`` says why not."""
+
+    available: bool
+    reason: str
+    path: Path | None = None
+
+
+_lock = threading.Lock()
+_status: KernelStatus | None = None
+_library: ctypes.CDLL | None = None
+
+
+def cache_dir() -> Path:
+    if os.environ.get("MBEXPLORE_CACHE_DIR"):
+        return Path(os.environ["MBEXPLORE_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "mbexplore"
+
+
+def cpu_flags() -> set[str]:
+    """The CPU feature flags Linux reports (empty elsewhere)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _compile(compiler: str, target: Path) -> str | None:
+    """Build the shared library at ``target`` (atomically); an error message, or None."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        done = subprocess.run([compiler, *CFLAGS, str(SOURCE), "-o", str(partial)],
+                              capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            lines = (done.stderr or done.stdout).strip().splitlines()
+            return f"{compiler} failed to build it: {lines[-1] if lines else f'exit status {done.returncode}'}"
+        os.replace(partial, target)  # another process may have built the same file: same bytes
+        return None
+    except (OSError, subprocess.SubprocessError) as err:
+        return f"{compiler} could not build it: {err}"
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def _load() -> KernelStatus:
+    global _library
+    if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
+        return KernelStatus(False, f"needs Linux on x86_64 (this is {platform.system()} on {platform.machine()})")
+    missing = [flag for flag in REQUIRED_CPU_FLAGS if flag not in cpu_flags()]
+    if missing:
+        return KernelStatus(False, f"this CPU lacks {', '.join(missing)}")
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not compiler:
+        return KernelStatus(False, "no C compiler found (set CC, or install gcc)")
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join((compiler, *CFLAGS)).encode()).hexdigest()[:16]
+    target = cache_dir() / "kernels" / f"amx_bf16_layer-{key}.so"
+    if not target.is_file():
+        error = _compile(compiler, target)
+        if error:
+            return KernelStatus(False, error)
+    try:
+        library = ctypes.CDLL(str(target))
+    except OSError as err:
+        return KernelStatus(False, f"cannot load {target}: {err}")
+    if library.mbx_request_amx() != 0:
+        return KernelStatus(False, "the OS refused this process the AMX tile state (Linux >= 5.16 grants it)")
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    library.mbx_amx_layer.argtypes = [ptr, i64, i64, i64, i64, ptr, i64, ptr, ctypes.c_int, i64, ctypes.c_int]
+    library.mbx_amx_layer.restype = None
+    _library = library
+    return KernelStatus(True, "compiled and loaded", target)
+
+
+def amx_bf16_status() -> KernelStatus:
+    """Build and load the kernel once per process; later calls return the first answer."""
+    global _status
+    with _lock:
+        if _status is None:
+            _status = _load()
+        return _status
+
+
+def pack_weight(weight: torch.Tensor) -> torch.Tensor:
+    """Members' bf16 weights in the kernel's tile layout: (B, k, n) -> (B, ceil(k/32), n/16, 16, 16, 2).
+
+    Rows past ``k`` (up to the next multiple of 32) are zero; the kernel reads only
+    the first ``k`` when ``k < 32``.
+    """
+    batch, k, n = weight.shape
+    if n % 16 or k % 2:
+        raise ValueError(f"the AMX layer needs an even k and n a multiple of 16 (got k={k}, n={n})")
+    padded = torch.nn.functional.pad(weight.to(torch.bfloat16), (0, 0, 0, -(-k // 32) * 32 - k))
+    tiles = padded.view(batch, -1, 16, 2, n // 16, 16)  # (b, k block, k pair, pair half, n tile, column)
+    return tiles.permute(0, 1, 4, 2, 5, 3).contiguous()
+
+
+def supports_shape(k: int, n: int) -> bool:
+    return k % 2 == 0 and (k < 32 or k % 32 == 0) and n % 16 == 0
+
+
+def amx_bf16_layer(x: torch.Tensor, packed: torch.Tensor, n: int, activation: str = "silu", ones_column: int = -1,
+                   out: torch.Tensor | None = None) -> torch.Tensor:
+    """``activation(x[b] @ w[b])`` for every member b, with ``w`` packed by :func:`pack_weight`.
+
+    x: (B, N, k) bf16, contiguous per member; its member dimension may be a stride-0
+    broadcast (one input for all members). packed: (B, ...) from :func:`pack_weight`.
+    Returns (B, N, n) bf16 (into ``out`` when given, contiguous). ``ones_column`` >= 0 is
+    set to 1.0 after the activation. Call only when :func:`amx_bf16_status` is available.
+    """
+    batch, rows, k = x.shape
+    if _library is None:
+        raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
+    if x.dtype != torch.bfloat16 or packed.dtype != torch.bfloat16 or x.device.type != "cpu":
+        raise ValueError("the AMX layer takes bf16 CPU tensors")
+    if not supports_shape(k, n) or packed.shape != (batch, -(-k // 32), n // 16, 16, 16, 2):
+        raise ValueError(f"shapes do not fit the AMX layer: x {tuple(x.shape)}, packed {tuple(packed.shape)}, n={n}")
+    member_stride = x.stride(0)
+    if x.stride(2) != 1 or x.stride(1) != k or (member_stride not in (0, rows * k) and batch > 1):
+        raise ValueError("the AMX layer needs x contiguous per member (member stride 0 or rows * k)")
+    if not packed.is_contiguous():
+        raise ValueError("packed weights must be contiguous")
+    if out is None:
+        out = torch.empty(batch, rows, n, dtype=torch.bfloat16)
+    elif out.shape != (batch, rows, n) or not out.is_contiguous() or out.dtype != torch.bfloat16:
+        raise ValueError(f"out must be a contiguous bf16 ({batch}, {rows}, {n}) tensor")
+    _library.mbx_amx_layer(x.data_ptr(), member_stride, batch, rows, k, packed.data_ptr(), n, out.data_ptr(),
+                           ACTIVATION_CODES[activation], ones_column, torch.get_num_threads())
+    return out

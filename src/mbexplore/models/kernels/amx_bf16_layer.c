@@ -1,0 +1,167 @@
+/*
+ * One hidden layer of the bf16 planning ensemble, fused: out[b] = act(x[b] @ w[b]).
+ *
+ * Why: in bf16 planning on a CPU with AMX, torch runs a layer as oneDNN's AMX bmm,
+ * which writes the bf16 pre-activations to memory, then a SiLU pass that reads
+ * them back, converts each to fp32, and spends ~20 cycles per 16 values on an
+ * exact exp and a division. That pass took more time than the matmul (46% of an
+ * exploration planning step against 34%). Here the activation is applied to each
+ * 32 x 32 block of fp32 accumulators while it is in L1, before the one rounding to
+ * bf16, with a short exp and a reciprocal (relative error ~1e-6, far below bf16's
+ * 2^-9), so the pre-activations never reach memory.
+ *
+ * What it computes differs from torch's bf16 layer only in rounding: torch rounds
+ * the matmul's fp32 sum to bf16 and then rounds SiLU of that; this rounds SiLU of
+ * the fp32 sum once (closer to an fp32 forward; see tests/test_amx_kernel.py).
+ * Every output is computed by one thread in a fixed order, so results do not
+ * depend on the thread count.
+ *
+ * Layouts (all contiguous, bf16 as uint16):
+ *   x:      (batch, rows, k), member b at x + b * x_batch_stride (0: one input for all)
+ *   packed: (batch, ceil(k / 32), n / 16, 16, 16, 2): each member's (k, n) weight cut into
+ *           32 x 16 tiles, each stored as AMX wants B: 16 rows of k-pairs, 2 values per column
+ *   out:    (batch, rows, n)
+ * Requirements (checked by the Python caller): k even and k < 32 or k % 32 == 0; n % 16 == 0.
+ */
+#include <immintrin.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
+#define ARCH_REQ_XCOMP_PERM 0x1023
+#define XFEATURE_XTILEDATA 18
+
+enum { ACT_NONE = 0, ACT_SILU = 1, ACT_RELU = 2 };
+
+/* Linux grants the AMX tile state per process on request; 0 on success. */
+int mbx_request_amx(void) { return (int)syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA); }
+
+typedef struct {
+    uint8_t palette_id, start_row, reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+} tile_config;
+
+/* x * sigmoid(x) = x / (1 + 2^t), t = -x log2(e) = n + f with n integer, |f| <= 1/2. */
+static inline __m512 silu16(__m512 x) {
+    __m512 t = _mm512_mul_ps(x, _mm512_set1_ps(-1.44269504088896341f));
+    /* |t| <= 126 keeps 2^t finite and normal; sigmoid is then 0 or 1 to fp32 precision */
+    t = _mm512_max_ps(_mm512_min_ps(t, _mm512_set1_ps(126.0f)), _mm512_set1_ps(-126.0f));
+    __m512 n = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 f = _mm512_sub_ps(t, n);
+    /* 2^f by its Taylor series in f ln 2 to degree 5 (relative error < 2e-6 on |f| <= 1/2) */
+    __m512 p = _mm512_set1_ps(1.3333558e-3f);
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.6181291e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.5504109e-2f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(2.4022651e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(6.9314718e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
+    __m512 d = _mm512_add_ps(_mm512_scalef_ps(p, n), _mm512_set1_ps(1.0f));
+    /* 1 / d: a 14-bit estimate and one Newton step */
+    __m512 r = _mm512_rcp14_ps(d);
+    r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
+    return _mm512_mul_ps(x, r);
+}
+
+static inline __m512 activate(__m512 v, int act) {
+    if (act == ACT_SILU) return silu16(v);
+    if (act == ACT_RELU) return _mm512_max_ps(v, _mm512_setzero_ps());
+    return v;
+}
+
+/* Rows [0, valid) of a 16 x 32 block held as two 16 x 16 fp32 tiles. */
+static inline void store_pair(const float *c0, const float *c1, uint16_t *out, int64_t out_stride, int valid,
+                              int act, uint32_t ones_mask) {
+    const __m512i ones = _mm512_set1_epi16(0x3F80); /* bf16 1.0 */
+    for (int r = 0; r < valid; r++) {
+        __m512 lo = activate(_mm512_load_ps(c0 + 16 * r), act), hi = activate(_mm512_load_ps(c1 + 16 * r), act);
+        __m512i v = (__m512i)_mm512_cvtne2ps_pbh(hi, lo);
+        if (ones_mask) v = _mm512_mask_mov_epi16(v, ones_mask, ones);
+        _mm512_storeu_si512((void *)(out + r * out_stride), v);
+    }
+}
+
+/* The same for a 16 x 16 block (the last one when n / 16 is odd). */
+static inline void store_single(const float *c0, uint16_t *out, int64_t out_stride, int valid, int act,
+                                uint16_t ones_mask) {
+    const __m256i ones = _mm256_set1_epi16(0x3F80);
+    for (int r = 0; r < valid; r++) {
+        __m256i v = (__m256i)_mm512_cvtneps_pbh(activate(_mm512_load_ps(c0 + 16 * r), act));
+        if (ones_mask) v = _mm256_mask_mov_epi16(v, ones_mask, ones);
+        _mm256_storeu_si256((__m256i *)(out + r * out_stride), v);
+    }
+}
+
+/*
+ * The layer for all members. ones_col >= 0 sets that output column to 1 after the
+ * activation (the folded bias's ones column of the next layer's input), -1 none.
+ * Work items are (member, 32-row strip) pairs, shared statically among `threads`.
+ */
+void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t k,
+                   const uint16_t *packed, int64_t n, uint16_t *out, int act, int64_t ones_col, int threads) {
+    const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16;
+    const int k_last = (int)(k < 32 ? k : 32); /* k < 32: one short k block */
+    const int64_t strips = (rows + 31) / 32, items = batch * strips;
+#pragma omp parallel num_threads(threads)
+    {
+        /* tiles 0-3: fp32 accumulators (2 row halves x 2 column tiles); 4-5: x; 6-7: w */
+        tile_config cfg;
+        memset(&cfg, 0, sizeof cfg);
+        cfg.palette_id = 1;
+        for (int t = 0; t < 4; t++) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
+        for (int t = 4; t < 6; t++) { cfg.rows[t] = 16; cfg.colsb[t] = (uint16_t)(2 * k_last); }
+        for (int t = 6; t < 8; t++) { cfg.rows[t] = (uint8_t)(k_last / 2); cfg.colsb[t] = 64; }
+        _tile_loadconfig(&cfg);
+        float acc[4][256] __attribute__((aligned(64)));
+        uint16_t *tail = NULL; /* a zero-padded copy of a last strip shorter than 32 rows */
+#pragma omp for schedule(static)
+        for (int64_t item = 0; item < items; item++) {
+            const int64_t b = item / strips, row0 = (item % strips) * 32;
+            const int valid = (int)(rows - row0 < 32 ? rows - row0 : 32);
+            const uint16_t *a = x + b * x_batch_stride + row0 * k;
+            if (valid < 32) {
+                if (!tail) tail = (uint16_t *)malloc((size_t)32 * k * 2);
+                memset(tail, 0, (size_t)32 * k * 2);
+                memcpy(tail, a, (size_t)valid * k * 2);
+                a = tail;
+            }
+            const uint16_t *w = packed + b * k_blocks * n_tiles * 512;
+            uint16_t *o = out + (b * rows + row0) * n;
+            for (int64_t nt = 0; nt < n_tiles; nt += 2) {
+                const int pair = nt + 1 < n_tiles;
+                _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
+                for (int64_t kb = 0; kb < k_blocks; kb++) {
+                    _tile_loadd(4, a + kb * 32, k * 2);
+                    _tile_loadd(5, a + 16 * k + kb * 32, k * 2);
+                    _tile_loadd(6, w + (kb * n_tiles + nt) * 512, 64);
+                    _tile_dpbf16ps(0, 4, 6);
+                    _tile_dpbf16ps(2, 5, 6);
+                    if (pair) {
+                        _tile_loadd(7, w + (kb * n_tiles + nt + 1) * 512, 64);
+                        _tile_dpbf16ps(1, 4, 7);
+                        _tile_dpbf16ps(3, 5, 7);
+                    }
+                }
+                const int64_t col0 = nt * 16;
+                const int top = valid < 16 ? valid : 16, bottom = valid - top;
+                _tile_stored(0, acc[0], 64);
+                _tile_stored(2, acc[2], 64);
+                if (pair) {
+                    _tile_stored(1, acc[1], 64);
+                    _tile_stored(3, acc[3], 64);
+                    const uint32_t mask = ones_col >= col0 && ones_col < col0 + 32 ? 1u << (ones_col - col0) : 0u;
+                    store_pair(acc[0], acc[1], o + col0, n, top, act, mask);
+                    if (bottom > 0) store_pair(acc[2], acc[3], o + 16 * n + col0, n, bottom, act, mask);
+                } else {
+                    const uint16_t mask = ones_col >= col0 && ones_col < col0 + 16 ? (uint16_t)(1u << (ones_col - col0)) : 0;
+                    store_single(acc[0], o + col0, n, top, act, mask);
+                    if (bottom > 0) store_single(acc[2], o + 16 * n + col0, n, bottom, act, mask);
+                }
+            }
+        }
+        _tile_release();
+        free(tail);
+    }
+}

@@ -1,0 +1,183 @@
+"""The native bf16 AMX layer (mbexplore.models.kernels) and its use by the planning copy.
+
+The kernel tests run where the kernel builds (a Linux x86 CPU with AMX-BF16 and a C
+compiler) and are skipped elsewhere; the fallback tests run everywhere.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+import pytest
+
+from mbexplore.models import kernels
+from mbexplore.models.ensemble import FoldedBiasEnsemble, GaussianEnsemble
+
+STATUS = kernels.amx_bf16_status()
+needs_kernel = pytest.mark.skipif(not STATUS.available, reason=f"AMX kernel unavailable here: {STATUS.reason}")
+
+
+def _reference(x: torch.Tensor, weight: torch.Tensor, activation: str, ones_column: int) -> torch.Tensor:
+    """The layer in fp32 from the same bf16 operands, rounded once to bf16."""
+    y = torch.bmm(x.float(), weight.float())
+    y = {"none": lambda v: v, "silu": F.silu, "relu": F.relu}[activation](y)
+    if ones_column >= 0:
+        y[..., ones_column] = 1.0
+    return y.to(torch.bfloat16)
+
+
+@needs_kernel
+@pytest.mark.parametrize("activation", ["none", "silu", "relu"])
+@pytest.mark.parametrize("batch,rows,k,n", [
+    (5, 700, 224, 224),   # the planner's hidden layer
+    (5, 100, 8, 224),     # the first layer: k < 32, one short k block
+    (3, 37, 64, 48),      # a last strip of 5 rows; n / 16 odd (a single last column tile)
+    (2, 16, 32, 16),      # one tile of everything
+    (1, 1, 2, 32),        # one row
+])
+def test_layer_equals_the_fp32_layer_rounded_once(activation, batch, rows, k, n):
+    gen = torch.Generator().manual_seed(rows + k)
+    x = torch.randn(batch, rows, k, generator=gen).bfloat16()
+    weight = (torch.randn(batch, k, n, generator=gen) * k ** -0.5).bfloat16()
+    ones = n - 3 if activation != "none" else -1
+    got = kernels.amx_bf16_layer(x, kernels.pack_weight(weight), n, activation, ones)
+    want = _reference(x, weight, activation, ones)
+    assert got.shape == (batch, rows, n) and got.dtype == torch.bfloat16
+    # fp32 sums in another order (absolute errors ~1e-6, which decide the rounding of values
+    # near zero), and SiLU with a ~1e-6 relative error: one bf16 ulp (at most 2^-7 relative)
+    # on a few values, equal elsewhere.
+    diff = (got.float() - want.float()).abs()
+    assert torch.all(diff <= want.float().abs() * 2.0 ** -7 + 1e-4), diff.max()
+    assert (diff > 0).float().mean().item() < 0.01
+    if ones >= 0:
+        assert torch.all(got[..., ones] == 1.0)
+
+
+@needs_kernel
+def test_layer_reads_one_input_for_all_members_and_writes_into_out():
+    gen = torch.Generator().manual_seed(1)
+    shared = torch.randn(96, 32, generator=gen).bfloat16()
+    weight = (torch.randn(4, 32, 64, generator=gen) * 0.2).bfloat16()
+    packed = kernels.pack_weight(weight)
+    out = torch.full((4, 96, 64), float("nan"), dtype=torch.bfloat16)
+    got = kernels.amx_bf16_layer(shared.unsqueeze(0).expand(4, -1, -1), packed, 64, "silu", out=out)
+    assert got.data_ptr() == out.data_ptr()
+    assert torch.equal(got, kernels.amx_bf16_layer(shared.expand(4, -1, -1).contiguous(), packed, 64, "silu"))
+    assert not torch.isnan(out).any()
+
+
+@needs_kernel
+def test_layer_does_not_depend_on_the_thread_count():
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(5, 301, 224, generator=gen).bfloat16()
+    packed = kernels.pack_weight((torch.randn(5, 224, 224, generator=gen) * 0.07).bfloat16())
+    threads = torch.get_num_threads()
+    try:
+        results = []
+        for count in (1, 2, 3):
+            torch.set_num_threads(count)
+            results.append(kernels.amx_bf16_layer(x, packed, 224, "silu", 200))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(results[0], r) for r in results[1:])
+
+
+@needs_kernel
+def test_layer_refuses_shapes_it_cannot_run():
+    x = torch.zeros(2, 10, 40, dtype=torch.bfloat16)  # k = 40: neither < 32 nor a multiple of 32
+    with pytest.raises(ValueError, match="shapes do not fit"):
+        kernels.amx_bf16_layer(x, torch.zeros(2, 2, 1, 16, 16, 2, dtype=torch.bfloat16), 16)
+    with pytest.raises(ValueError, match="bf16"):
+        kernels.amx_bf16_layer(x.float(), torch.zeros(2, 2, 1, 16, 16, 2, dtype=torch.bfloat16), 16)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        kernels.pack_weight(torch.zeros(2, 32, 20))
+
+
+def test_pack_weight_lays_out_vnni_tiles():
+    """Tile (k block, n tile), row r, column c holds the pair w[32 kb + 2r + (0, 1), 16 nt + c]."""
+    weight = torch.arange(2 * 40 * 32, dtype=torch.float32).view(2, 40, 32)
+    packed = kernels.pack_weight(weight)
+    assert packed.shape == (2, 2, 2, 16, 16, 2)
+    kb, nt, r, c = 1, 1, 3, 5
+    k, col = 32 * kb + 2 * r, 16 * nt + c
+    assert packed[1, kb, nt, r, c].tolist() == [weight[1, k, col].bfloat16().item(), weight[1, k + 1, col].bfloat16().item()]
+    assert torch.all(packed[:, 1, :, 4:] == 0)  # rows 40..63 of the second k block: zero padding
+
+
+def test_a_missing_compiler_or_cpu_feature_is_reported_not_raised(monkeypatch, tmp_path):
+    monkeypatch.setenv("MBEXPLORE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernels.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(kernels.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(kernels, "cpu_flags", lambda: {"avx512f", "avx2"})
+    status = kernels._load()
+    assert not status.available and "avx512_bf16" in status.reason and "amx_bf16" in status.reason
+    monkeypatch.setattr(kernels, "cpu_flags", lambda: set(kernels.REQUIRED_CPU_FLAGS))
+    monkeypatch.setenv("CC", "false")  # a "compiler" that fails
+    status = kernels._load()
+    assert not status.available and status.reason.startswith("false failed to build it"), status.reason
+    assert not any(tmp_path.rglob("*.so")) and not any(tmp_path.rglob("*.tmp"))  # nothing half-written
+
+
+@needs_kernel
+def test_the_built_library_is_reused_from_the_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("MBEXPLORE_CACHE_DIR", str(tmp_path))
+    first = kernels._load()
+    assert first.available and first.path.parent == tmp_path / "kernels"
+    stamp = first.path.stat().st_mtime_ns
+    second = kernels._load()
+    assert second.path == first.path and first.path.stat().st_mtime_ns == stamp
+    assert [p.name for p in (tmp_path / "kernels").iterdir()] == [first.path.name]
+
+
+@pytest.mark.parametrize("activation", ["silu", "tanh"])
+def test_planning_copy_uses_the_kernel_only_where_it_can(activation):
+    ensemble = GaussianEnsemble(5, 4, hidden_size=40, num_hidden_layers=2, activation=activation)
+    auto = FoldedBiasEnsemble(ensemble, torch.bfloat16, "auto")
+    assert auto.uses_amx_kernel == (STATUS.available and activation == "silu")
+    assert not FoldedBiasEnsemble(ensemble, torch.bfloat16, "torch").uses_amx_kernel
+    assert not FoldedBiasEnsemble(ensemble, torch.float16, "auto").uses_amx_kernel
+    with pytest.raises(ValueError, match="allowed: auto, torch"):
+        FoldedBiasEnsemble(ensemble, torch.bfloat16, "amx")
+
+
+@needs_kernel
+def test_planning_copy_with_the_kernel_is_at_least_as_close_to_fp32_as_torchs():
+    """A 4 x 200 ensemble with biases (the planner's shape), all members and a subset,
+    on a broadcast input as the exploration planner passes it."""
+    gen = torch.Generator().manual_seed(5)
+    ensemble = GaussianEnsemble(6, 4, generator=gen)
+    with torch.no_grad():
+        for layer in [*ensemble.hidden, ensemble.head]:
+            layer.weight.mul_(3.0)
+            layer.bias.normal_(std=0.3, generator=gen)
+    with_kernel = FoldedBiasEnsemble(ensemble, torch.bfloat16, "auto")
+    with_torch = FoldedBiasEnsemble(ensemble, torch.bfloat16, "torch")
+    assert with_kernel.uses_amx_kernel
+    x = torch.randn(777, 6, generator=gen)
+    for members, inputs in ((None, x.unsqueeze(0).expand(5, -1, -1)), (torch.tensor([0, 2, 4]), x.expand(3, -1, -1).contiguous())):
+        with torch.inference_mode():
+            exact, _ = ensemble(inputs.contiguous(), members)
+            kernel_mean, kernel_logvar = with_kernel(inputs, members)
+            torch_mean, torch_logvar = with_torch(inputs, members)
+        assert kernel_mean.shape == torch_mean.shape == exact.shape
+        kernel_error = (kernel_mean.float() - exact).abs().mean().item()
+        torch_error = (torch_mean.float() - exact).abs().mean().item()
+        assert 0 < kernel_error <= torch_error, (kernel_error, torch_error)
+        assert (kernel_logvar.float() - torch_logvar.float()).abs().max().item() < 0.1
+
+
+def test_planner_kernel_setting_reaches_the_planning_copy():
+    import numpy as np
+
+    from mbexplore.config import ConfigError, load_config
+    from mbexplore.runner.build import build_model, build_mpc_agent
+    from mbexplore.tasks import get_task
+
+    task = get_task("cartpole", 200)
+    for kernel in ("auto", "torch"):
+        config = load_config("cartpole", preset="tiny", overrides=["device=cpu", "planner.precision=bf16", f"planner.kernel={kernel}"])
+        model = build_model(config, task, torch.device("cpu"), torch.Generator().manual_seed(0))
+        build_mpc_agent(config, task, model, np.array([-1.0]), np.array([1.0]), torch.Generator().manual_seed(1))
+        assert model._planning_ensemble.uses_amx_kernel == (kernel == "auto" and STATUS.available)
+    with pytest.raises(ConfigError, match="auto.*torch"):
+        load_config("cartpole", preset="tiny", overrides=["planner.kernel=amx"])
