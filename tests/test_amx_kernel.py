@@ -181,3 +181,27 @@ def test_planner_kernel_setting_reaches_the_planning_copy():
         assert model._planning_ensemble.uses_amx_kernel == (kernel == "auto" and STATUS.available)
     with pytest.raises(ConfigError, match="auto.*torch"):
         load_config("cartpole", preset="tiny", overrides=["planner.kernel=amx"])
+
+
+def test_an_unwritable_cache_is_reported_not_raised(monkeypatch, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("MBEXPLORE_CACHE_DIR", str(blocker / "cache"))  # under a file: mkdir fails
+    monkeypatch.setattr(kernels.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(kernels.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(kernels, "cpu_flags", lambda: set(kernels.REQUIRED_CPU_FLAGS))
+    monkeypatch.setenv("CC", "cc")
+    status = kernels._load()
+    assert not status.available and "could not build it" in status.reason, status.reason
+
+
+@needs_kernel
+def test_a_broken_cached_library_is_built_again(monkeypatch, tmp_path):
+    monkeypatch.setenv("MBEXPLORE_CACHE_DIR", str(tmp_path / "first"))
+    name = kernels._load().path.name
+    broken = tmp_path / "second" / "kernels" / name  # a path not loaded yet (dlopen reuses loaded ones)
+    broken.parent.mkdir(parents=True)
+    broken.write_bytes(b"not a shared library")
+    monkeypatch.setenv("MBEXPLORE_CACHE_DIR", str(tmp_path / "second"))
+    status = kernels._load()
+    assert status.available and status.path == broken and broken.stat().st_size > 1000

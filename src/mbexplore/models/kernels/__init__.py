@@ -68,9 +68,9 @@ def cpu_flags() -> set[str]:
 
 def _compile(compiler: str, target: Path) -> str | None:
     """Build the shared library at ``target`` (atomically); an error message, or None."""
-    target.parent.mkdir(parents=True, exist_ok=True)
     partial = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
+        target.parent.mkdir(parents=True, exist_ok=True)
         done = subprocess.run([compiler, *CFLAGS, str(SOURCE), "-o", str(partial)],
                               capture_output=True, text=True, timeout=300)
         if done.returncode != 0:
@@ -81,7 +81,10 @@ def _compile(compiler: str, target: Path) -> str | None:
     except (OSError, subprocess.SubprocessError) as err:
         return f"{compiler} could not build it: {err}"
     finally:
-        partial.unlink(missing_ok=True)
+        try:
+            partial.unlink(missing_ok=True)
+        except OSError:  # its folder could not be made either
+            pass
 
 
 def _load() -> KernelStatus:
@@ -94,17 +97,24 @@ def _load() -> KernelStatus:
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not compiler:
         return KernelStatus(False, "no C compiler found (set CC, or install gcc)")
-    source = SOURCE.read_bytes()
+    try:
+        source = SOURCE.read_bytes()
+    except OSError as err:
+        return KernelStatus(False, f"its source is missing from the installed package: {err}")
     key = hashlib.sha256(source + " ".join((compiler, *CFLAGS)).encode()).hexdigest()[:16]
     target = cache_dir() / "kernels" / f"amx_bf16_layer-{key}.so"
-    if not target.is_file():
-        error = _compile(compiler, target)
-        if error:
-            return KernelStatus(False, error)
-    try:
-        library = ctypes.CDLL(str(target))
-    except OSError as err:
-        return KernelStatus(False, f"cannot load {target}: {err}")
+    library = None
+    for attempt in range(2):  # a cached file that does not load (cut short, say) is built again once
+        if attempt or not target.is_file():
+            error = _compile(compiler, target)
+            if error:
+                return KernelStatus(False, error)
+        try:
+            library = ctypes.CDLL(str(target))
+            break
+        except OSError as err:
+            if attempt:
+                return KernelStatus(False, f"cannot load {target}: {err}")
     if library.mbx_request_amx() != 0:
         return KernelStatus(False, "the OS refused this process the AMX tile state (Linux >= 5.16 grants it)")
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
