@@ -205,3 +205,30 @@ def test_a_broken_cached_library_is_built_again(monkeypatch, tmp_path):
     monkeypatch.setenv("MBEXPLORE_CACHE_DIR", str(tmp_path / "second"))
     status = kernels._load()
     assert status.available and status.path == broken and broken.stat().st_size > 1000
+
+
+@needs_kernel
+@pytest.mark.parametrize("columns,n", [(8, 16), (36, 48), (32, 32)])
+def test_head_gives_the_fp32_sums_of_its_real_columns(columns, n):
+    gen = torch.Generator().manual_seed(columns)
+    x = torch.randn(5, 333, 224, generator=gen).bfloat16()
+    weight = (torch.randn(5, 224, columns, generator=gen) * 0.07).bfloat16()
+    got = kernels.amx_bf16_head(x, kernels.pack_weight(F.pad(weight, (0, n - columns))), n, columns)
+    want = torch.bmm(x.float(), weight.float())
+    assert got.dtype == torch.float32 and got.shape == (5, 333, columns)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * want.abs().max().item())
+
+
+@needs_kernel
+def test_soft_clamp_matches_torchs_on_a_strided_slice():
+    from mbexplore.models.ensemble import soft_clamp_logvar
+
+    gen = torch.Generator().manual_seed(3)
+    head = torch.randn(5, 999, 2 * 17, generator=gen) * 20  # raw log-variances far outside the bounds too
+    raw = head[..., 17:]  # the log-variance half of a head output: rows 34 apart
+    low, high = torch.full((1, 17), -10.0), torch.linspace(-1.0, 0.5, 17).view(1, 17)
+    got = kernels.soft_clamp(raw, low, high)
+    assert got.shape == raw.shape and got.is_contiguous()
+    torch.testing.assert_close(got, soft_clamp_logvar(raw, low, high), rtol=0, atol=2e-5)
+    # A soft clamp: past its upper bound by at most exp(-(high - low)) (< 1.7e-4 here), as torch's.
+    assert torch.all(got >= low - 1e-6) and torch.all(got <= high + 1.7e-4)

@@ -219,7 +219,9 @@ def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation, ker
             exact_mean, exact_logvar = ensemble(x, members)
             ref_mean, ref_logvar = plain_bf16(x.bfloat16(), members)
             mean, logvar = folded(x, members, workspace=workspace)
-        assert mean.dtype == torch.bfloat16 and mean.shape == (batch, 300, 3) and logvar.shape == (batch, 300, 3)
+        # The AMX kernel's head returns its fp32 sums, torch's path the bf16 matmul's output.
+        assert mean.dtype == (torch.float32 if folded.uses_amx_kernel else torch.bfloat16)
+        assert mean.shape == (batch, 300, 3) and logvar.shape == (batch, 300, 3)
         # Against the unfolded bf16 copy: the same weights, only the bias added at another
         # point of the fp32 accumulation, so a few bf16 ulps at most.
         scale = ref_mean.float().abs().amax().item()

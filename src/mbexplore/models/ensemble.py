@@ -422,8 +422,16 @@ class FoldedBiasEnsemble:
             self.max_logvar = ensemble.max_logvar.detach().to(dtype)
         self._activate = _INPLACE.get(type(ensemble.activation), ensemble.activation)
         self._block_weights = MemberBlockWeights()  # the weights never change: no version
-        # The hidden layers' weights in the kernel's tile layout, (B, k/32, n/16, 16, 16, 2) each.
-        self._packed = [kernels.pack_weight(w) for w in self.weights[:-1]] if self.uses_amx_kernel else []
+        # The hidden layers' weights in the kernel's tile layout, (B, k/32, n/16, 16, 16, 2) each, and the
+        # head's with its columns zero-padded to a multiple of 16; fp32 bounds for the kernel's clamp.
+        self._packed: list[torch.Tensor] = []
+        if self.uses_amx_kernel:
+            self._packed = [kernels.pack_weight(w) for w in self.weights[:-1]]
+            head = self.weights[-1]
+            self._head_width = _aligned(head.shape[-1], 16)
+            self._packed_head = kernels.pack_weight(F.pad(head, (0, self._head_width - head.shape[-1])))
+            self._min_logvar32 = ensemble.min_logvar.detach().float()
+            self._max_logvar32 = ensemble.max_logvar.detach().float()
 
     @property
     def widest_layer(self) -> int:
@@ -435,7 +443,7 @@ class FoldedBiasEnsemble:
     def forward(
         self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: (B', N, in), any float dtype -> mean, logvar (B', N, out) in ``dtype``."""
+        """x: (B', N, in), any float dtype -> mean, logvar (B', N, out) in ``dtype`` (fp32 with the AMX kernel)."""
         mean, raw_logvar = self.forward_unclamped(x, members, workspace)
         return mean, self.clamp_logvar(raw_logvar)
 
@@ -470,11 +478,11 @@ class FoldedBiasEnsemble:
     def _kernel_forward_unclamped(
         self, x: torch.Tensor, members: torch.Tensor | None, workspace: ForwardWorkspace | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`forward_unclamped` with the hidden layers in the AMX kernel: x (B', N, in) -> (B', N, out) x 2.
+        """:meth:`forward_unclamped` with every layer in the AMX kernel: x (B', N, in) -> mean, raw
+        log-variance (B', N, out) each, in fp32 (the head's fp32 sums, never rounded to bf16).
 
-        The kernel shares its rows among the threads itself, so only the output head
-        (a plain ``bmm``) is cut into row blocks. An input broadcast over the members
-        (the exploration planner's all-member forward) is padded and read once.
+        An input broadcast over the members (the exploration planner's all-member
+        forward) is padded and read once.
         """
         batch, rows = x.shape[0], x.shape[1]
         padding = self.weights[0].shape[1] - self.in_size
@@ -488,13 +496,14 @@ class FoldedBiasEnsemble:
             width = weight.shape[-1]
             out = None if buffers is None else buffers[i % 2][: batch * rows * width].view(batch, rows, width)
             h = kernels.amx_bf16_layer(h, packed[i], width, self._kernel_activation, ones, out=out)
-        blocks = thread_balanced_blocks(batch, rows)
-        head = self._block_weights.get(self.weights[-1:], members, blocks)[0]
-        out = torch.bmm(h.view(batch * blocks, rows // blocks, h.shape[-1]), head)
-        if blocks > 1:
-            out = out.view(batch, rows, out.shape[-1])
+        head = self._packed_head if members is None else self._packed_head[members]
+        out = kernels.amx_bf16_head(h, head, self._head_width, 2 * self.out_size)
         return out[..., : self.out_size], out[..., self.out_size :]
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
-        """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`, with the bounds in ``dtype``."""
+        """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`: with torch's kernels in ``dtype``
+        (bounds rounded to it), with the AMX kernel in fp32 by its native clamp (one pass; torch's
+        five elementwise passes on these small strided tensors cost ~0.5 ms per forward)."""
+        if self.uses_amx_kernel:
+            return kernels.soft_clamp(raw_logvar.float(), self._min_logvar32, self._max_logvar32)
         return soft_clamp_logvar(raw_logvar, self.min_logvar, self.max_logvar)

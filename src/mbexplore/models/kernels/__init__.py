@@ -118,8 +118,10 @@ def _load() -> KernelStatus:
     if library.mbx_request_amx() != 0:
         return KernelStatus(False, "the OS refused this process the AMX tile state (Linux >= 5.16 grants it)")
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    library.mbx_amx_layer.argtypes = [ptr, i64, i64, i64, i64, ptr, i64, ptr, ctypes.c_int, i64, ctypes.c_int]
+    library.mbx_amx_layer.argtypes = [ptr, i64, i64, i64, i64, ptr, i64, ptr, ctypes.c_int, i64, ctypes.c_int, ptr, i64]
     library.mbx_amx_layer.restype = None
+    library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
+    library.mbx_soft_clamp.restype = None
     _library = library
     return KernelStatus(True, "compiled and loaded", target)
 
@@ -160,6 +162,58 @@ def amx_bf16_layer(x: torch.Tensor, packed: torch.Tensor, n: int, activation: st
     Returns (B, N, n) bf16 (into ``out`` when given, contiguous). ``ones_column`` >= 0 is
     set to 1.0 after the activation. Call only when :func:`amx_bf16_status` is available.
     """
+    _check_layer_inputs(x, packed, n)
+    batch, rows, _ = x.shape
+    if out is None:
+        out = torch.empty(batch, rows, n, dtype=torch.bfloat16)
+    elif out.shape != (batch, rows, n) or not out.is_contiguous() or out.dtype != torch.bfloat16:
+        raise ValueError(f"out must be a contiguous bf16 ({batch}, {rows}, {n}) tensor")
+    _run_layer(x, packed, n, out.data_ptr(), ACTIVATION_CODES[activation], ones_column, None, 0)
+    return out
+
+
+def amx_bf16_head(x: torch.Tensor, packed: torch.Tensor, n: int, columns: int) -> torch.Tensor:
+    """The output head: ``(x[b] @ w[b])[:, :columns]`` in fp32, no activation, for every member b.
+
+    As :func:`amx_bf16_layer`, with ``w`` zero-padded to ``n`` (a multiple of 16) columns
+    before packing; only the first ``columns`` are written. Returns (B, N, columns) fp32.
+    """
+    _check_layer_inputs(x, packed, n)
+    if not 0 < columns <= n:
+        raise ValueError(f"columns must be in 1..{n} (got {columns})")
+    out = torch.empty(x.shape[0], x.shape[1], columns, dtype=torch.float32)
+    _run_layer(x, packed, n, None, 0, -1, out.data_ptr(), columns)
+    return out
+
+
+def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """PETS A.1's soft clamp (``ensemble.soft_clamp_logvar``) in one native pass, fp32.
+
+    raw: (..., O) fp32 with unit stride in O and equal strides between its rows (a
+    column slice of a head output is fine); low, high: (O,) or (1, O). Returns a
+    contiguous (..., O) fp32 tensor. Its exp and log1p are short polynomials, within
+    ~1e-6 of torch's.
+    """
+    if _library is None:
+        raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
+    columns = raw.shape[-1]
+    rows = raw.numel() // max(columns, 1)
+    if raw.dtype != torch.float32 or raw.device.type != "cpu":
+        raise ValueError("soft_clamp takes fp32 CPU tensors")
+    flat_rows = raw.reshape(rows, columns) if not raw.is_contiguous() else raw.view(rows, columns)
+    if flat_rows.stride(-1) != 1:
+        flat_rows = flat_rows.contiguous()
+    low = low.detach().reshape(-1).float().contiguous()
+    high = high.detach().reshape(-1).float().contiguous()
+    if low.numel() != columns or high.numel() != columns:
+        raise ValueError(f"bounds must have {columns} values")
+    out = torch.empty(raw.shape, dtype=torch.float32)
+    _library.mbx_soft_clamp(flat_rows.data_ptr(), rows, flat_rows.stride(0) if rows > 1 else columns, columns,
+                            low.data_ptr(), high.data_ptr(), out.data_ptr(), torch.get_num_threads())
+    return out
+
+
+def _check_layer_inputs(x: torch.Tensor, packed: torch.Tensor, n: int) -> None:
     batch, rows, k = x.shape
     if _library is None:
         raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
@@ -172,10 +226,9 @@ def amx_bf16_layer(x: torch.Tensor, packed: torch.Tensor, n: int, activation: st
         raise ValueError("the AMX layer needs x contiguous per member (member stride 0 or rows * k)")
     if not packed.is_contiguous():
         raise ValueError("packed weights must be contiguous")
-    if out is None:
-        out = torch.empty(batch, rows, n, dtype=torch.bfloat16)
-    elif out.shape != (batch, rows, n) or not out.is_contiguous() or out.dtype != torch.bfloat16:
-        raise ValueError(f"out must be a contiguous bf16 ({batch}, {rows}, {n}) tensor")
-    _library.mbx_amx_layer(x.data_ptr(), member_stride, batch, rows, k, packed.data_ptr(), n, out.data_ptr(),
-                           ACTIVATION_CODES[activation], ones_column, torch.get_num_threads())
-    return out
+
+
+def _run_layer(x, packed, n, out_bf16, activation_code, ones_column, out_f32, out_f32_columns) -> None:
+    batch, rows, k = x.shape
+    _library.mbx_amx_layer(x.data_ptr(), x.stride(0) if batch > 1 else 0, batch, rows, k, packed.data_ptr(), n,
+                           out_bf16, activation_code, ones_column, torch.get_num_threads(), out_f32, out_f32_columns)

@@ -20,7 +20,8 @@
  *   x:      (batch, rows, k), member b at x + b * x_batch_stride (0: one input for all)
  *   packed: (batch, ceil(k / 32), n / 16, 16, 16, 2): each member's (k, n) weight cut into
  *           32 x 16 tiles, each stored as AMX wants B: 16 rows of k-pairs, 2 values per column
- *   out:    (batch, rows, n)
+ *   out:    (batch, rows, n) bf16; or, for the output head, out_f32: (batch, rows, out_f32_cols) fp32
+ *           (its first out_f32_cols <= n columns, no activation)
  * Requirements (checked by the Python caller): k even and k < 32 or k % 32 == 0; n % 16 == 0.
  */
 #include <immintrin.h>
@@ -65,6 +66,63 @@ static inline __m512 silu16(__m512 x) {
     return _mm512_mul_ps(x, r);
 }
 
+/* exp(y) for y <= 0 (down to where it is 0 in fp32), by the same 2^t split as silu16. */
+static inline __m512 exp_nonpositive16(__m512 y) {
+    __m512 t = _mm512_max_ps(_mm512_mul_ps(y, _mm512_set1_ps(1.44269504088896341f)), _mm512_set1_ps(-150.0f));
+    __m512 n = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 f = _mm512_sub_ps(t, n);
+    __m512 p = _mm512_set1_ps(1.535336188319500e-4f); /* 2^f to degree 6: relative error < 1e-7 */
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.339887440266574e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.618437357674640e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.550332471162809e-2f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(2.402264791363012e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(6.931472028550421e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
+    return _mm512_scalef_ps(p, n);
+}
+
+/* softplus(y) = max(y, 0) + log1p(exp(-|y|)); log1p(e) = 2 atanh(s) with s = e / (2 + e) in
+ * [0, 1/3], by its series to s^11 (error < 1e-7). */
+static inline __m512 softplus16(__m512 y) {
+    __m512 e = exp_nonpositive16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(y)));
+    __m512 d = _mm512_add_ps(e, _mm512_set1_ps(2.0f));
+    __m512 r = _mm512_rcp14_ps(d);
+    r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
+    __m512 s = _mm512_mul_ps(e, r), s2 = _mm512_mul_ps(s, s);
+    __m512 q = _mm512_set1_ps(1.0f / 11.0f);
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 9.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 7.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 5.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 3.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f));
+    return _mm512_fmadd_ps(_mm512_add_ps(s, s), q, _mm512_max_ps(y, _mm512_setzero_ps()));
+}
+
+/* PETS A.1's soft clamp of a log-variance between lo and hi (soft_clamp_logvar in ensemble.py). */
+static inline __m512 soft_clamp16(__m512 raw, __m512 lo, __m512 hi) {
+    __m512 l = _mm512_sub_ps(hi, softplus16(_mm512_sub_ps(hi, raw)));
+    return _mm512_add_ps(lo, softplus16(_mm512_sub_ps(l, lo)));
+}
+
+/*
+ * out[r, c] = the soft clamp of raw[r * raw_stride + c] between lo[c] and hi[c], r < rows, c < cols;
+ * out (rows, cols) contiguous fp32. Threads only for arrays big enough to pay for them.
+ */
+void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t cols, const float *lo,
+                    const float *hi, float *out, int threads) {
+    const int64_t blocks = (cols + 15) / 16;
+#pragma omp parallel for num_threads(rows * cols >= 65536 ? threads : 1) schedule(static)
+    for (int64_t r = 0; r < rows; r++) {
+        for (int64_t b = 0; b < blocks; b++) {
+            const int64_t c0 = 16 * b, left = cols - c0;
+            const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+            __m512 v = _mm512_maskz_loadu_ps(m, raw + r * raw_stride + c0);
+            __m512 y = soft_clamp16(v, _mm512_maskz_loadu_ps(m, lo + c0), _mm512_maskz_loadu_ps(m, hi + c0));
+            _mm512_mask_storeu_ps(out + r * cols + c0, m, y);
+        }
+    }
+}
+
 static inline __m512 activate(__m512 v, int act) {
     if (act == ACT_SILU) return silu16(v);
     if (act == ACT_RELU) return _mm512_max_ps(v, _mm512_setzero_ps());
@@ -94,13 +152,21 @@ static inline void store_single(const float *c0, uint16_t *out, int64_t out_stri
     }
 }
 
+/* Rows [0, valid) of a 16 x 16 fp32 tile to an fp32 output, columns [0, cols) of it (cols <= 16). */
+static inline void store_f32(const float *c0, float *out, int64_t out_stride, int valid, int64_t cols) {
+    if (cols <= 0) return;
+    const __mmask16 m = cols >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cols) - 1u);
+    for (int r = 0; r < valid; r++) _mm512_mask_storeu_ps(out + r * out_stride, m, _mm512_load_ps(c0 + 16 * r));
+}
+
 /*
  * The layer for all members. ones_col >= 0 sets that output column to 1 after the
  * activation (the folded bias's ones column of the next layer's input), -1 none.
  * Work items are (member, 32-row strip) pairs, shared statically among `threads`.
  */
 void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t k,
-                   const uint16_t *packed, int64_t n, uint16_t *out, int act, int64_t ones_col, int threads) {
+                   const uint16_t *packed, int64_t n, uint16_t *out, int act, int64_t ones_col, int threads,
+                   float *out_f32, int64_t out_f32_cols) {
     const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16;
     const int k_last = (int)(k < 32 ? k : 32); /* k < 32: one short k block */
     const int64_t strips = (rows + 31) / 32, items = batch * strips;
@@ -128,7 +194,8 @@ void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int
                 a = tail;
             }
             const uint16_t *w = packed + b * k_blocks * n_tiles * 512;
-            uint16_t *o = out + (b * rows + row0) * n;
+            uint16_t *o = out_f32 ? NULL : out + (b * rows + row0) * n;
+            float *of = out_f32 ? out_f32 + (b * rows + row0) * out_f32_cols : NULL;
             for (int64_t nt = 0; nt < n_tiles; nt += 2) {
                 const int pair = nt + 1 < n_tiles;
                 _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
@@ -148,7 +215,17 @@ void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int
                 const int top = valid < 16 ? valid : 16, bottom = valid - top;
                 _tile_stored(0, acc[0], 64);
                 _tile_stored(2, acc[2], 64);
-                if (pair) {
+                if (of) { /* the output head: plain fp32 sums, its real columns only */
+                    const int64_t cols = out_f32_cols - col0;
+                    store_f32(acc[0], of + col0, out_f32_cols, top, cols);
+                    store_f32(acc[2], of + 16 * out_f32_cols + col0, out_f32_cols, bottom, cols);
+                    if (pair) {
+                        _tile_stored(1, acc[1], 64);
+                        _tile_stored(3, acc[3], 64);
+                        store_f32(acc[1], of + col0 + 16, out_f32_cols, top, cols - 16);
+                        store_f32(acc[3], of + 16 * out_f32_cols + col0 + 16, out_f32_cols, bottom, cols - 16);
+                    }
+                } else if (pair) {
                     _tile_stored(1, acc[1], 64);
                     _tile_stored(3, acc[3], 64);
                     const uint32_t mask = ones_col >= col0 && ones_col < col0 + 32 ? 1u << (ones_col - col0) : 0u;
