@@ -208,15 +208,23 @@ def test_a_broken_cached_library_is_built_again(monkeypatch, tmp_path):
 
 
 @needs_kernel
-@pytest.mark.parametrize("columns,n", [(8, 16), (36, 48), (32, 32)])
-def test_head_gives_the_fp32_sums_of_its_real_columns(columns, n):
-    gen = torch.Generator().manual_seed(columns)
+@pytest.mark.parametrize("out_size,n", [(4, 16), (18, 48), (16, 32)])
+def test_head_gives_the_fp32_sums_of_its_real_columns(out_size, n):
+    gen = torch.Generator().manual_seed(out_size)
     x = torch.randn(5, 333, 224, generator=gen).bfloat16()
-    weight = (torch.randn(5, 224, columns, generator=gen) * 0.07).bfloat16()
-    got = kernels.amx_bf16_head(x, kernels.pack_weight(F.pad(weight, (0, n - columns))), n, columns)
+    weight = (torch.randn(5, 224, 2 * out_size, generator=gen) * 0.07).bfloat16()
+    packed = kernels.pack_weight(F.pad(weight, (0, n - 2 * out_size)))
+    mean, logvar = kernels.amx_bf16_head(x, packed, n, out_size)
     want = torch.bmm(x.float(), weight.float())
-    assert got.dtype == torch.float32 and got.shape == (5, 333, columns)
-    torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * want.abs().max().item())
+    atol = 1e-5 * want.abs().max().item()
+    assert mean.dtype == logvar.dtype == torch.float32 and mean.shape == logvar.shape == (5, 333, out_size)
+    torch.testing.assert_close(mean, want[..., :out_size], rtol=0, atol=atol)
+    torch.testing.assert_close(logvar, want[..., out_size:], rtol=0, atol=atol)
+    # Into rows 100..432 of bigger arrays, as the exploration planner's row chunks write.
+    big = torch.full((2, 5, 500, out_size), float("nan"))
+    kernels.amx_bf16_head(x, packed, n, out_size, out=(big[0, :, 100:433], big[1, :, 100:433]))
+    assert torch.equal(big[0, :, 100:433], mean) and torch.equal(big[1, :, 100:433], logvar)
+    assert torch.isnan(big[:, :, :100]).all() and torch.isnan(big[:, :, 433:]).all()  # nothing outside
 
 
 @needs_kernel

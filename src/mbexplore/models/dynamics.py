@@ -198,6 +198,16 @@ class DynamicsModel(nn.Module):
         in ``planning_dtype`` (the planner clamps only the rows it samples from)."""
         x = self.model_input(obs, action)
         chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
+        ensemble = self._planning_ensemble
+        if getattr(ensemble, "uses_amx_kernel", False):
+            # The kernel writes each chunk's outputs into its rows of one array: no concatenation.
+            shape = (self.ensemble_size, x.shape[0], self.obs_dim)
+            mean, raw_logvar = torch.empty(shape), torch.empty(shape)
+            for i in range(0, x.shape[0], chunk):
+                rows = slice(i, i + chunk)
+                ensemble.forward_unclamped(x[rows].unsqueeze(0).expand(self.ensemble_size, -1, -1),
+                                           workspace=self._planning_workspace, outputs=(mean[:, rows], raw_logvar[:, rows]))
+            return mean, raw_logvar
         parts = [
             self._plan_forward_unclamped(x[i : i + chunk].unsqueeze(0).expand(self.ensemble_size, -1, -1))
             for i in range(0, max(1, x.shape[0]), chunk)

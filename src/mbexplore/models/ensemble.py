@@ -448,11 +448,18 @@ class FoldedBiasEnsemble:
         return mean, self.clamp_logvar(raw_logvar)
 
     def forward_unclamped(
-        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None,
+        outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`forward` without the log-variance clamp (see :meth:`GaussianEnsemble.forward_unclamped`)."""
+        """:meth:`forward` without the log-variance clamp (see :meth:`GaussianEnsemble.forward_unclamped`).
+
+        ``outputs`` (only with the AMX kernel): fp32 views to write the mean and raw
+        log-variance into, as :func:`mbexplore.models.kernels.amx_bf16_head` takes them.
+        """
         if self.uses_amx_kernel:
-            return self._kernel_forward_unclamped(x, members, workspace)
+            return self._kernel_forward_unclamped(x, members, workspace, outputs)
+        if outputs is not None:
+            raise ValueError("outputs= needs the AMX kernel (uses_amx_kernel)")
         batch, rows = x.shape[0], x.shape[1]
         blocks = thread_balanced_blocks(batch, rows) if x.device.type == "cpu" else 1
         weights = self._block_weights.get(self.weights, members, blocks)
@@ -476,13 +483,15 @@ class FoldedBiasEnsemble:
         return out[..., : self.out_size], out[..., self.out_size :]
 
     def _kernel_forward_unclamped(
-        self, x: torch.Tensor, members: torch.Tensor | None, workspace: ForwardWorkspace | None
+        self, x: torch.Tensor, members: torch.Tensor | None, workspace: ForwardWorkspace | None,
+        outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`forward_unclamped` with every layer in the AMX kernel: x (B', N, in) -> mean, raw
         log-variance (B', N, out) each, in fp32 (the head's fp32 sums, never rounded to bf16).
 
         An input broadcast over the members (the exploration planner's all-member
-        forward) is padded and read once.
+        forward) is padded and read once. ``outputs``: two fp32 (B', N, out) views to
+        write the mean and raw log-variance into (see :func:`kernels.amx_bf16_head`).
         """
         batch, rows = x.shape[0], x.shape[1]
         padding = self.weights[0].shape[1] - self.in_size
@@ -497,8 +506,7 @@ class FoldedBiasEnsemble:
             out = None if buffers is None else buffers[i % 2][: batch * rows * width].view(batch, rows, width)
             h = kernels.amx_bf16_layer(h, packed[i], width, self._kernel_activation, ones, out=out)
         head = self._packed_head if members is None else self._packed_head[members]
-        out = kernels.amx_bf16_head(h, head, self._head_width, 2 * self.out_size)
-        return out[..., : self.out_size], out[..., self.out_size :]
+        return kernels.amx_bf16_head(h, head, self._head_width, self.out_size, out=outputs)
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
         """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`: with torch's kernels in ``dtype``

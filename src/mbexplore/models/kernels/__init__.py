@@ -118,7 +118,8 @@ def _load() -> KernelStatus:
     if library.mbx_request_amx() != 0:
         return KernelStatus(False, "the OS refused this process the AMX tile state (Linux >= 5.16 grants it)")
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    library.mbx_amx_layer.argtypes = [ptr, i64, i64, i64, i64, ptr, i64, ptr, ctypes.c_int, i64, ctypes.c_int, ptr, i64]
+    library.mbx_amx_layer.argtypes = [ptr, i64, i64, i64, i64, ptr, i64, ptr, ctypes.c_int, i64, ctypes.c_int,
+                                      ptr, ptr, i64, i64]
     library.mbx_amx_layer.restype = None
     library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_soft_clamp.restype = None
@@ -168,22 +169,37 @@ def amx_bf16_layer(x: torch.Tensor, packed: torch.Tensor, n: int, activation: st
         out = torch.empty(batch, rows, n, dtype=torch.bfloat16)
     elif out.shape != (batch, rows, n) or not out.is_contiguous() or out.dtype != torch.bfloat16:
         raise ValueError(f"out must be a contiguous bf16 ({batch}, {rows}, {n}) tensor")
-    _run_layer(x, packed, n, out.data_ptr(), ACTIVATION_CODES[activation], ones_column, None, 0)
+    _library.mbx_amx_layer(x.data_ptr(), _member_stride(x), *x.shape, packed.data_ptr(), n, out.data_ptr(),
+                           ACTIVATION_CODES[activation], ones_column, torch.get_num_threads(), None, None, 0, 0)
     return out
 
 
-def amx_bf16_head(x: torch.Tensor, packed: torch.Tensor, n: int, columns: int) -> torch.Tensor:
-    """The output head: ``(x[b] @ w[b])[:, :columns]`` in fp32, no activation, for every member b.
+def amx_bf16_head(x: torch.Tensor, packed: torch.Tensor, n: int, out_size: int,
+                  out: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The output head in fp32, no activation: mean and raw log-variance, (B, N, out_size) each.
 
-    As :func:`amx_bf16_layer`, with ``w`` zero-padded to ``n`` (a multiple of 16) columns
-    before packing; only the first ``columns`` are written. Returns (B, N, columns) fp32.
+    ``x[b] @ w[b]`` for every member b, as :func:`amx_bf16_layer`, where ``w`` is the
+    (k, 2 out_size) head zero-padded to ``n`` (a multiple of 16) columns before
+    packing; its first ``out_size`` columns go to the mean, the next ``out_size`` to the
+    log-variance. ``out``: two fp32 (B, N, out_size) tensors to write into, rows
+    contiguous and the member stride the same in both (row chunks of one bigger array).
     """
     _check_layer_inputs(x, packed, n)
-    if not 0 < columns <= n:
-        raise ValueError(f"columns must be in 1..{n} (got {columns})")
-    out = torch.empty(x.shape[0], x.shape[1], columns, dtype=torch.float32)
-    _run_layer(x, packed, n, None, 0, -1, out.data_ptr(), columns)
-    return out
+    batch, rows, _ = x.shape
+    if not 0 < 2 * out_size <= n:
+        raise ValueError(f"2 x out_size must be in 1..{n} (got out_size={out_size})")
+    if out is None:
+        out = (torch.empty(batch, rows, out_size), torch.empty(batch, rows, out_size))
+    mean, logvar = out
+    for t in out:
+        if (t.shape != (batch, rows, out_size) or t.dtype != torch.float32 or t.stride(2) != 1
+                or (rows > 1 and t.stride(1) != out_size) or t.stride(0) != mean.stride(0)):
+            raise ValueError(f"head outputs must be fp32 ({batch}, {rows}, {out_size}) with rows {out_size} apart "
+                             "and one member stride")
+    _library.mbx_amx_layer(x.data_ptr(), _member_stride(x), batch, rows, x.shape[2], packed.data_ptr(), n, None,
+                           0, -1, torch.get_num_threads(), mean.data_ptr(), logvar.data_ptr(), out_size,
+                           mean.stride(0))
+    return mean, logvar
 
 
 def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
@@ -228,7 +244,5 @@ def _check_layer_inputs(x: torch.Tensor, packed: torch.Tensor, n: int) -> None:
         raise ValueError("packed weights must be contiguous")
 
 
-def _run_layer(x, packed, n, out_bf16, activation_code, ones_column, out_f32, out_f32_columns) -> None:
-    batch, rows, k = x.shape
-    _library.mbx_amx_layer(x.data_ptr(), x.stride(0) if batch > 1 else 0, batch, rows, k, packed.data_ptr(), n,
-                           out_bf16, activation_code, ones_column, torch.get_num_threads(), out_f32, out_f32_columns)
+def _member_stride(x: torch.Tensor) -> int:
+    return x.stride(0) if x.shape[0] > 1 else 0

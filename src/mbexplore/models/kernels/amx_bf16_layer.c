@@ -20,8 +20,10 @@
  *   x:      (batch, rows, k), member b at x + b * x_batch_stride (0: one input for all)
  *   packed: (batch, ceil(k / 32), n / 16, 16, 16, 2): each member's (k, n) weight cut into
  *           32 x 16 tiles, each stored as AMX wants B: 16 rows of k-pairs, 2 values per column
- *   out:    (batch, rows, n) bf16; or, for the output head, out_f32: (batch, rows, out_f32_cols) fp32
- *           (its first out_f32_cols <= n columns, no activation)
+ *   out:    (batch, rows, n) bf16; or, for the output head (no activation), its first 2 * out_size
+ *           columns in fp32: columns [0, out_size) to mean (the predicted mean), the next out_size to
+ *           logvar (the raw log-variance), each (batch, rows, out_size) with member b at
+ *           b * out_member_stride (so row chunks can write into one array for all rows)
  * Requirements (checked by the Python caller): k even and k < 32 or k % 32 == 0; n % 16 == 0.
  */
 #include <immintrin.h>
@@ -152,11 +154,27 @@ static inline void store_single(const float *c0, uint16_t *out, int64_t out_stri
     }
 }
 
-/* Rows [0, valid) of a 16 x 16 fp32 tile to an fp32 output, columns [0, cols) of it (cols <= 16). */
-static inline void store_f32(const float *c0, float *out, int64_t out_stride, int valid, int64_t cols) {
-    if (cols <= 0) return;
-    const __mmask16 m = cols >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cols) - 1u);
-    for (int r = 0; r < valid; r++) _mm512_mask_storeu_ps(out + r * out_stride, m, _mm512_load_ps(c0 + 16 * r));
+/* Rows [0, valid) of the head's 16 x 16 fp32 tile of columns [col0, col0 + 16): those below out_size
+ * to mean, those in [out_size, 2 out_size) to logvar (rows out_size apart). The mean's columns sit
+ * in their own lanes; the log-variance's are moved down by a lane permutation where the tile
+ * starts among the mean's columns (a compressing store is several times slower). */
+static inline void store_head(const float *c0, float *mean, float *logvar, int64_t out_size, int64_t col0,
+                              int valid) {
+    const int64_t mean_lanes = out_size > col0 ? (out_size - col0 < 16 ? out_size - col0 : 16) : 0;
+    const int64_t shift = out_size > col0 ? out_size - col0 : 0; /* lanes before the first logvar column */
+    const int64_t first = col0 > out_size ? col0 - out_size : 0;  /* its logvar column */
+    int64_t logvar_lanes = 16 - shift;
+    if (logvar_lanes > out_size - first) logvar_lanes = out_size - first;
+    if (logvar_lanes < 0) logvar_lanes = 0;
+    const __mmask16 to_mean = (__mmask16)((1u << mean_lanes) - 1u), to_logvar = (__mmask16)((1u << logvar_lanes) - 1u);
+    const __m512i down = _mm512_add_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                                          _mm512_set1_epi32((int)(shift & 15)));
+    float *m = mean + col0, *l = logvar + first;
+    for (int r = 0; r < valid; r++) {
+        __m512 v = _mm512_load_ps(c0 + 16 * r);
+        if (to_mean) _mm512_mask_storeu_ps(m + r * out_size, to_mean, v);
+        if (to_logvar) _mm512_mask_storeu_ps(l + r * out_size, to_logvar, shift ? _mm512_permutexvar_ps(down, v) : v);
+    }
 }
 
 /*
@@ -166,7 +184,7 @@ static inline void store_f32(const float *c0, float *out, int64_t out_stride, in
  */
 void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t k,
                    const uint16_t *packed, int64_t n, uint16_t *out, int act, int64_t ones_col, int threads,
-                   float *out_f32, int64_t out_f32_cols) {
+                   float *mean, float *logvar, int64_t out_size, int64_t out_member_stride) {
     const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16;
     const int k_last = (int)(k < 32 ? k : 32); /* k < 32: one short k block */
     const int64_t strips = (rows + 31) / 32, items = batch * strips;
@@ -194,8 +212,8 @@ void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int
                 a = tail;
             }
             const uint16_t *w = packed + b * k_blocks * n_tiles * 512;
-            uint16_t *o = out_f32 ? NULL : out + (b * rows + row0) * n;
-            float *of = out_f32 ? out_f32 + (b * rows + row0) * out_f32_cols : NULL;
+            uint16_t *o = mean ? NULL : out + (b * rows + row0) * n;
+            const int64_t head_offset = b * out_member_stride + row0 * out_size;
             for (int64_t nt = 0; nt < n_tiles; nt += 2) {
                 const int pair = nt + 1 < n_tiles;
                 _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
@@ -215,15 +233,16 @@ void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int
                 const int top = valid < 16 ? valid : 16, bottom = valid - top;
                 _tile_stored(0, acc[0], 64);
                 _tile_stored(2, acc[2], 64);
-                if (of) { /* the output head: plain fp32 sums, its real columns only */
-                    const int64_t cols = out_f32_cols - col0;
-                    store_f32(acc[0], of + col0, out_f32_cols, top, cols);
-                    store_f32(acc[2], of + 16 * out_f32_cols + col0, out_f32_cols, bottom, cols);
+                if (mean) { /* the output head: plain fp32 sums, its real columns only */
+                    float *m = mean + head_offset, *l = logvar + head_offset;
+                    const int64_t below = 16 * out_size; /* the strip's second 16 rows */
+                    store_head(acc[0], m, l, out_size, col0, top);
+                    if (bottom > 0) store_head(acc[2], m + below, l + below, out_size, col0, bottom);
                     if (pair) {
                         _tile_stored(1, acc[1], 64);
                         _tile_stored(3, acc[3], 64);
-                        store_f32(acc[1], of + col0 + 16, out_f32_cols, top, cols - 16);
-                        store_f32(acc[3], of + 16 * out_f32_cols + col0 + 16, out_f32_cols, bottom, cols - 16);
+                        store_head(acc[1], m, l, out_size, col0 + 16, top);
+                        if (bottom > 0) store_head(acc[3], m + below, l + below, out_size, col0 + 16, bottom);
                     }
                 } else if (pair) {
                     _tile_stored(1, acc[1], 64);
