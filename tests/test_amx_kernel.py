@@ -240,3 +240,116 @@ def test_soft_clamp_matches_torchs_on_a_strided_slice():
     torch.testing.assert_close(got, soft_clamp_logvar(raw, low, high), rtol=0, atol=2e-5)
     # A soft clamp: past its upper bound by at most exp(-(high - low)) (< 1.7e-4 here), as torch's.
     assert torch.all(got >= low - 1e-6) and torch.all(got <= high + 1.7e-4)
+
+
+@needs_kernel
+def test_nan_stays_nan_as_in_torch():
+    """A NaN input spoils its row (NaN x 0 is NaN in the matmul), and no activation or clamp
+    turns it back into a number (AVX-512 max / min drop NaN unless told not to)."""
+    nan = float("nan")
+    x = torch.full((1, 2, 32), 0.5)
+    x[0, 1, 3] = nan
+    weight = torch.randn(1, 32, 32, generator=torch.Generator().manual_seed(4)).bfloat16()
+    packed = kernels.pack_weight(weight)
+    for activation in ("silu", "relu", "none"):
+        y = kernels.amx_bf16_layer(x.bfloat16(), packed, 32, activation)
+        assert torch.isnan(y[0, 1]).all() and not torch.isnan(y[0, 0]).any(), activation
+    raw = torch.tensor([[0.0, nan, -50.0, 50.0]])
+    clamped = kernels.soft_clamp(raw, torch.full((4,), -10.0), torch.full((4,), 0.5))
+    assert torch.isnan(clamped[0, 1]) and not torch.isnan(clamped[0, [0, 2, 3]]).any()
+
+
+@needs_kernel
+@pytest.mark.parametrize("out_size", [1, 17, 30])
+def test_head_with_odd_widths_and_a_short_last_strip(out_size):
+    """340 rows: the last strip has 20 (a full top half and 4 of the bottom half)."""
+    n = -(-2 * out_size // 16) * 16
+    gen = torch.Generator().manual_seed(out_size)
+    x = torch.randn(3, 340, 32, generator=gen).bfloat16()
+    weight = (torch.randn(3, 32, 2 * out_size, generator=gen) * 0.2).bfloat16()
+    mean, logvar = kernels.amx_bf16_head(x, kernels.pack_weight(F.pad(weight, (0, n - 2 * out_size))), n, out_size)
+    want = torch.bmm(x.float(), weight.float())
+    torch.testing.assert_close(torch.cat([mean, logvar], dim=-1), want, rtol=0, atol=1e-4)
+
+
+@needs_kernel
+def test_wrappers_refuse_tensors_the_kernel_cannot_take():
+    x = torch.zeros(2, 10, 32, dtype=torch.bfloat16)
+    packed = kernels.pack_weight(torch.zeros(2, 32, 16))
+    with pytest.raises(ValueError, match="contiguous per member"):
+        kernels.amx_bf16_layer(torch.zeros(2, 32, 10, dtype=torch.bfloat16).transpose(1, 2), packed, 16)
+    shared = torch.zeros(1, 10, 4).expand(2, -1, -1)  # both members would write the same rows
+    with pytest.raises(ValueError, match="member stride"):
+        kernels.amx_bf16_head(x, packed, 16, 4, out=(shared, shared))
+    with pytest.raises(ValueError, match="fp32 CPU"):
+        kernels.soft_clamp(torch.zeros(3, 4), torch.zeros(4).bfloat16(), torch.zeros(4))
+
+
+def test_loader_reports_a_home_less_user(monkeypatch):
+    monkeypatch.delenv("MBEXPLORE_CACHE_DIR", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setattr(kernels.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(kernels.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(kernels, "cpu_flags", lambda: set(kernels.REQUIRED_CPU_FLAGS))
+
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(kernels.Path, "home", staticmethod(no_home))
+    status = kernels._load()
+    assert not status.available and status.cpu_supported and "home directory" in status.reason
+
+
+def _pretend_status(monkeypatch, available: bool, cpu_supported: bool):
+    from mbexplore.models import ensemble as ensemble_module
+
+    monkeypatch.setattr(kernels, "amx_bf16_status", lambda: kernels.KernelStatus(available, "pretended", None, cpu_supported))
+    monkeypatch.setattr(ensemble_module, "_KERNEL_FALLBACK_WARNED", False)
+
+
+def test_planning_copy_packs_every_layer_when_the_kernel_is_there(monkeypatch):
+    """Runs on any machine: only the construction, which is plain torch."""
+    _pretend_status(monkeypatch, available=True, cpu_supported=True)
+    ensemble = GaussianEnsemble(40, 4, hidden_size=200, num_hidden_layers=3)
+    folded = FoldedBiasEnsemble(ensemble, torch.bfloat16, "auto")
+    assert folded.uses_amx_kernel
+    # First layer: 40 inputs + ones -> 41, past 32 so to the kernel's multiple of 32; hidden 200 + ones -> 224.
+    assert [tuple(w.shape[1:]) for w in folded.weights] == [(64, 224), (224, 224), (224, 224), (224, 8)]
+    assert [tuple(p.shape) for p in folded._packed] == [(5, 2, 14, 16, 16, 2)] + [(5, 7, 14, 16, 16, 2)] * 2
+    assert tuple(folded._packed_head.shape) == (5, 7, 1, 16, 16, 2) and folded._head_width == 16
+
+
+def test_a_cpu_with_amx_that_cannot_run_the_kernel_warns_once(monkeypatch, recwarn):
+    from mbexplore.models.ensemble import KernelFallbackWarning
+
+    ensemble = GaussianEnsemble(5, 4, hidden_size=40, num_hidden_layers=2)
+    _pretend_status(monkeypatch, available=False, cpu_supported=False)
+    FoldedBiasEnsemble(ensemble, torch.bfloat16, "auto")
+    assert not [w for w in recwarn if w.category is KernelFallbackWarning]  # another CPU: torch is the path
+    _pretend_status(monkeypatch, available=False, cpu_supported=True)
+    for _ in range(3):
+        assert not FoldedBiasEnsemble(ensemble, torch.bfloat16, "auto").uses_amx_kernel
+    FoldedBiasEnsemble(ensemble, torch.bfloat16, "torch")  # asked for torch: nothing to say
+    messages = [str(w.message) for w in recwarn if w.category is KernelFallbackWarning]
+    assert len(messages) == 1 and "pretended" in messages[0] and "planner.kernel=torch" in messages[0]
+
+
+@needs_kernel
+def test_a_copy_made_where_the_kernel_is_missing_runs_torchs_path(monkeypatch):
+    """copy.deepcopy (which a DynamicsModel copy makes of its planning copy) re-checks the kernel."""
+    import copy
+
+    gen = torch.Generator().manual_seed(8)
+    ensemble = GaussianEnsemble(40, 4, hidden_size=64, num_hidden_layers=2, generator=gen)
+    folded = FoldedBiasEnsemble(ensemble, torch.bfloat16, "auto")
+    x = torch.randn(5, 100, 40, generator=gen)
+    with torch.inference_mode():
+        want_mean, want_logvar = folded(x)
+        same = copy.deepcopy(folded)
+        assert same.uses_amx_kernel and torch.equal(same(x)[0], want_mean)
+        _pretend_status(monkeypatch, available=False, cpu_supported=False)
+        fallback = copy.deepcopy(folded)
+        assert not fallback.uses_amx_kernel
+        mean, logvar = fallback(x)
+    torch.testing.assert_close(mean.float(), want_mean, rtol=0, atol=0.02 * want_mean.abs().max().item())
+    torch.testing.assert_close(logvar.float(), want_logvar, rtol=0, atol=0.07)

@@ -226,9 +226,8 @@ def test_folded_bias_copy_computes_the_ensemble_to_bf16_rounding(activation, ker
         # point of the fp32 accumulation, so a few bf16 ulps at most.
         scale = ref_mean.float().abs().amax().item()
         torch.testing.assert_close(mean.float(), ref_mean.float(), rtol=0, atol=0.03 * scale)
-        # The clamp runs in bf16 on raw log-variances near -8, where one ulp is 0.0625: the
-        # AMX layer, which rounds once after the activation where the plain copy rounds before
-        # and after it, may move a raw value by that one ulp.
+        # The plain copy clamps in bf16, on raw log-variances near -8 where one ulp is 0.0625;
+        # the AMX path clamps its head's fp32 sums in fp32, so it may differ by that one ulp.
         atol = 0.07 if folded.uses_amx_kernel else 0.06
         torch.testing.assert_close(logvar.float(), ref_logvar.float(), rtol=0, atol=atol)
         # And no farther from the fp32 ensemble than the plain bf16 copy is.

@@ -135,7 +135,8 @@ class DynamicsModel(nn.Module):
 
     def _plan_forward_unclamped(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """All members on ``x`` (B, N, in) in ``planning_dtype``: mean in fp32, the raw
-        log-variance still in ``planning_dtype`` and unclamped (see :meth:`_planning_logvar`)."""
+        log-variance unclamped (see :meth:`_planning_logvar`), in ``planning_dtype`` (fp32 from
+        the AMX kernel, whose head never rounds to bf16)."""
         mean, raw_logvar = self._planning_ensemble.forward_unclamped(x, workspace=self._planning_workspace)
         return mean.float(), raw_logvar
 
@@ -195,14 +196,15 @@ class DynamicsModel(nn.Module):
     def _plan_all_members(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member on every input in the planning precision, in row chunks on CPUs:
         (N, O), (N, A) -> mean (B, N, O) in fp32 and the unclamped log-variance (B, N, O)
-        in ``planning_dtype`` (the planner clamps only the rows it samples from)."""
+        in ``planning_dtype`` or, from the AMX kernel, fp32 (the planner clamps only the rows it
+        samples from)."""
         x = self.model_input(obs, action)
         chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
         ensemble = self._planning_ensemble
         if getattr(ensemble, "uses_amx_kernel", False):
             # The kernel writes each chunk's outputs into its rows of one array: no concatenation.
             shape = (self.ensemble_size, x.shape[0], self.obs_dim)
-            mean, raw_logvar = torch.empty(shape), torch.empty(shape)
+            mean, raw_logvar = torch.empty(shape, dtype=torch.float32), torch.empty(shape, dtype=torch.float32)
             for i in range(0, x.shape[0], chunk):
                 rows = slice(i, i + chunk)
                 ensemble.forward_unclamped(x[rows].unsqueeze(0).expand(self.ensemble_size, -1, -1),

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mbexplore.config import MbexploreWarning
 from mbexplore.models import kernels
 
 PLANNING_KERNELS = ("auto", "torch")
@@ -340,6 +342,24 @@ class GaussianEnsemble(nn.Module):
         return loss
 
 
+class KernelFallbackWarning(MbexploreWarning):
+    """``planner.kernel=auto`` on a CPU made for the AMX layer, which could not be built or run here."""
+
+
+_KERNEL_FALLBACK_WARNED = False
+
+
+def _warn_kernel_fallback(status: kernels.KernelStatus) -> None:
+    """Once per process, and only where the CPU has what the kernel needs (elsewhere torch's
+    kernels are simply the path, nothing to warn about)."""
+    global _KERNEL_FALLBACK_WARNED
+    if status.cpu_supported and not _KERNEL_FALLBACK_WARNED:
+        _KERNEL_FALLBACK_WARNED = True
+        warnings.warn(KernelFallbackWarning(
+            f"planner.kernel=auto: this CPU has AMX, but the fused bf16 layer is unavailable ({status.reason}); "
+            "planning runs torch's kernels, ~1.5x slower (planner.kernel=torch says so and silences this)"), stacklevel=4)
+
+
 FOLD_ALIGN = 32
 """Widths of the folded planning layers are rounded up to a multiple of this. The AMX
 bf16 matmul of this CPU is fastest on multiples of 32: at a cart-pole all-member
@@ -396,8 +416,11 @@ class FoldedBiasEnsemble:
         self.dtype = dtype
         layers = [*ensemble.hidden, ensemble.head]
         activation = next((name for name, cls in ACTIVATIONS.items() if type(ensemble.activation) is cls), None)
-        self.uses_amx_kernel = (kernel == "auto" and dtype == torch.bfloat16 and ensemble.head.weight.device.type == "cpu"
-                                and activation in kernels.ACTIVATION_CODES and kernels.amx_bf16_status().available)
+        wants_kernel = (kernel == "auto" and dtype == torch.bfloat16 and ensemble.head.weight.device.type == "cpu"
+                        and activation in kernels.ACTIVATION_CODES)
+        self.uses_amx_kernel = wants_kernel and kernels.amx_bf16_status().available
+        if wants_kernel and not self.uses_amx_kernel:
+            _warn_kernel_fallback(kernels.amx_bf16_status())
         self._kernel_activation = activation
         self.weights: list[torch.Tensor] = []  # (B, K, M) per layer
         self.ones_columns: list[int] = []  # where each hidden layer's output keeps its ones
@@ -430,12 +453,19 @@ class FoldedBiasEnsemble:
             head = self.weights[-1]
             self._head_width = _aligned(head.shape[-1], 16)
             self._packed_head = kernels.pack_weight(F.pad(head, (0, self._head_width - head.shape[-1])))
-            self._min_logvar32 = ensemble.min_logvar.detach().float()
-            self._max_logvar32 = ensemble.max_logvar.detach().float()
+            self._min_logvar32 = ensemble.min_logvar.detach().float().clone()  # a snapshot, as the bf16 copy's
+            self._max_logvar32 = ensemble.max_logvar.detach().float().clone()
 
     @property
     def widest_layer(self) -> int:
         return max(w.shape[-1] for w in self.weights)
+
+    def __setstate__(self, state: dict) -> None:
+        # A copy (copy.deepcopy comes here) made where the kernel cannot run, as after a move to
+        # another machine: torch's path runs the same weights (its padding is only wider).
+        self.__dict__.update(state)
+        if self.uses_amx_kernel and not kernels.amx_bf16_status().available:
+            self.uses_amx_kernel = False
 
     def __call__(self, x, members=None, workspace=None):
         return self.forward(x, members, workspace)

@@ -40,6 +40,7 @@ class KernelStatus:
     available: bool
     reason: str
     path: Path | None = None
+    cpu_supported: bool = False  # the CPU has every flag the kernel needs (so a failure is worth a warning)
 
 
 _lock = threading.Lock()
@@ -88,6 +89,18 @@ def _compile(compiler: str, target: Path) -> str | None:
 
 
 def _load() -> KernelStatus:
+    try:
+        return _try_load()
+    except Exception as err:  # noqa: BLE001 - a home-less user, an unreadable cache: report, never raise
+        return KernelStatus(False, f"{type(err).__name__}: {err}", cpu_supported=_cpu_supported())
+
+
+def _cpu_supported() -> bool:
+    return (platform.system() == "Linux" and platform.machine() in ("x86_64", "AMD64")
+            and all(flag in cpu_flags() for flag in REQUIRED_CPU_FLAGS))
+
+
+def _try_load() -> KernelStatus:
     global _library
     if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
         return KernelStatus(False, f"needs Linux on x86_64 (this is {platform.system()} on {platform.machine()})")
@@ -96,11 +109,11 @@ def _load() -> KernelStatus:
         return KernelStatus(False, f"this CPU lacks {', '.join(missing)}")
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not compiler:
-        return KernelStatus(False, "no C compiler found (set CC, or install gcc)")
+        return KernelStatus(False, "no C compiler found (set CC, or install gcc)", cpu_supported=True)
     try:
         source = SOURCE.read_bytes()
     except OSError as err:
-        return KernelStatus(False, f"its source is missing from the installed package: {err}")
+        return KernelStatus(False, f"its source is missing from the installed package: {err}", cpu_supported=True)
     key = hashlib.sha256(source + " ".join((compiler, *CFLAGS)).encode()).hexdigest()[:16]
     target = cache_dir() / "kernels" / f"amx_bf16_layer-{key}.so"
     library = None
@@ -108,23 +121,25 @@ def _load() -> KernelStatus:
         if attempt or not target.is_file():
             error = _compile(compiler, target)
             if error:
-                return KernelStatus(False, error)
+                return KernelStatus(False, error, cpu_supported=True)
         try:
-            library = ctypes.CDLL(str(target))
+            library = ctypes.CDLL(str(target), use_errno=True)
             break
         except OSError as err:
             if attempt:
-                return KernelStatus(False, f"cannot load {target}: {err}")
+                return KernelStatus(False, f"cannot load {target}: {err}", cpu_supported=True)
     if library.mbx_request_amx() != 0:
-        return KernelStatus(False, "the OS refused this process the AMX tile state (Linux >= 5.16 grants it)")
+        error = ctypes.get_errno()
+        return KernelStatus(False, "the OS refused this process the AMX tile state (arch_prctl"
+                            f"{f': {os.strerror(error)}' if error else ''}; Linux grants it from 5.16)", cpu_supported=True)
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     library.mbx_amx_layer.argtypes = [ptr, i64, i64, i64, i64, ptr, i64, ptr, ctypes.c_int, i64, ctypes.c_int,
                                       ptr, ptr, i64, i64]
-    library.mbx_amx_layer.restype = None
+    library.mbx_amx_layer.restype = ctypes.c_int
     library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_soft_clamp.restype = None
     _library = library
-    return KernelStatus(True, "compiled and loaded", target)
+    return KernelStatus(True, "compiled and loaded", target, cpu_supported=True)
 
 
 def amx_bf16_status() -> KernelStatus:
@@ -167,10 +182,10 @@ def amx_bf16_layer(x: torch.Tensor, packed: torch.Tensor, n: int, activation: st
     batch, rows, _ = x.shape
     if out is None:
         out = torch.empty(batch, rows, n, dtype=torch.bfloat16)
-    elif out.shape != (batch, rows, n) or not out.is_contiguous() or out.dtype != torch.bfloat16:
-        raise ValueError(f"out must be a contiguous bf16 ({batch}, {rows}, {n}) tensor")
-    _library.mbx_amx_layer(x.data_ptr(), _member_stride(x), *x.shape, packed.data_ptr(), n, out.data_ptr(),
-                           ACTIVATION_CODES[activation], ones_column, torch.get_num_threads(), None, None, 0, 0)
+    elif out.shape != (batch, rows, n) or not out.is_contiguous() or out.dtype != torch.bfloat16 or out.device.type != "cpu":
+        raise ValueError(f"out must be a contiguous bf16 CPU ({batch}, {rows}, {n}) tensor")
+    _check(_library.mbx_amx_layer(x.data_ptr(), _member_stride(x), *x.shape, packed.data_ptr(), n, out.data_ptr(),
+                                  ACTIVATION_CODES[activation], ones_column, torch.get_num_threads(), None, None, 0, 0))
     return out
 
 
@@ -192,14 +207,20 @@ def amx_bf16_head(x: torch.Tensor, packed: torch.Tensor, n: int, out_size: int,
         out = (torch.empty(batch, rows, out_size), torch.empty(batch, rows, out_size))
     mean, logvar = out
     for t in out:
-        if (t.shape != (batch, rows, out_size) or t.dtype != torch.float32 or t.stride(2) != 1
-                or (rows > 1 and t.stride(1) != out_size) or t.stride(0) != mean.stride(0)):
-            raise ValueError(f"head outputs must be fp32 ({batch}, {rows}, {out_size}) with rows {out_size} apart "
-                             "and one member stride")
-    _library.mbx_amx_layer(x.data_ptr(), _member_stride(x), batch, rows, x.shape[2], packed.data_ptr(), n, None,
-                           0, -1, torch.get_num_threads(), mean.data_ptr(), logvar.data_ptr(), out_size,
-                           mean.stride(0))
+        if (t.shape != (batch, rows, out_size) or t.dtype != torch.float32 or t.device.type != "cpu"
+                or (out_size > 1 and t.stride(2) != 1) or (rows > 1 and t.stride(1) != out_size)
+                or t.stride(0) != mean.stride(0) or (batch > 1 and t.stride(0) < rows * out_size)):
+            raise ValueError(f"head outputs must be fp32 CPU ({batch}, {rows}, {out_size}) tensors with rows "
+                             f"{out_size} apart and one member stride of at least rows x {out_size}")
+    _check(_library.mbx_amx_layer(x.data_ptr(), _member_stride(x), batch, rows, x.shape[2], packed.data_ptr(), n,
+                                  None, 0, -1, torch.get_num_threads(), mean.data_ptr(), logvar.data_ptr(), out_size,
+                                  mean.stride(0)))
     return mean, logvar
+
+
+def _check(code: int) -> None:
+    if code != 0:
+        raise MemoryError("the AMX layer could not allocate its buffer for a short last row strip")
 
 
 def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
@@ -214,7 +235,7 @@ def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torc
         raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
     columns = raw.shape[-1]
     rows = raw.numel() // max(columns, 1)
-    if raw.dtype != torch.float32 or raw.device.type != "cpu":
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (raw, low, high)):
         raise ValueError("soft_clamp takes fp32 CPU tensors")
     flat_rows = raw.reshape(rows, columns) if not raw.is_contiguous() else raw.view(rows, columns)
     if flat_rows.stride(-1) != 1:
@@ -233,7 +254,7 @@ def _check_layer_inputs(x: torch.Tensor, packed: torch.Tensor, n: int) -> None:
     batch, rows, k = x.shape
     if _library is None:
         raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
-    if x.dtype != torch.bfloat16 or packed.dtype != torch.bfloat16 or x.device.type != "cpu":
+    if x.dtype != torch.bfloat16 or packed.dtype != torch.bfloat16 or x.device.type != "cpu" or packed.device.type != "cpu":
         raise ValueError("the AMX layer takes bf16 CPU tensors")
     if not supports_shape(k, n) or packed.shape != (batch, -(-k // 32), n // 16, 16, 16, 2):
         raise ValueError(f"shapes do not fit the AMX layer: x {tuple(x.shape)}, packed {tuple(packed.shape)}, n={n}")

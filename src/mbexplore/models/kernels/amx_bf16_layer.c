@@ -103,7 +103,9 @@ static inline __m512 softplus16(__m512 y) {
 /* PETS A.1's soft clamp of a log-variance between lo and hi (soft_clamp_logvar in ensemble.py). */
 static inline __m512 soft_clamp16(__m512 raw, __m512 lo, __m512 hi) {
     __m512 l = _mm512_sub_ps(hi, softplus16(_mm512_sub_ps(hi, raw)));
-    return _mm512_add_ps(lo, softplus16(_mm512_sub_ps(l, lo)));
+    __m512 y = _mm512_add_ps(lo, softplus16(_mm512_sub_ps(l, lo)));
+    /* softplus16's max and min drop a NaN; torch's clamp keeps it, and so does this */
+    return _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask(raw, raw, _CMP_UNORD_Q), raw);
 }
 
 /*
@@ -127,7 +129,7 @@ void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t 
 
 static inline __m512 activate(__m512 v, int act) {
     if (act == ACT_SILU) return silu16(v);
-    if (act == ACT_RELU) return _mm512_max_ps(v, _mm512_setzero_ps());
+    if (act == ACT_RELU) return _mm512_max_ps(_mm512_setzero_ps(), v); /* NaN (the second operand) stays NaN */
     return v;
 }
 
@@ -182,12 +184,13 @@ static inline void store_head(const float *c0, float *mean, float *logvar, int64
  * activation (the folded bias's ones column of the next layer's input), -1 none.
  * Work items are (member, 32-row strip) pairs, shared statically among `threads`.
  */
-void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t k,
+int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t k,
                    const uint16_t *packed, int64_t n, uint16_t *out, int act, int64_t ones_col, int threads,
                    float *mean, float *logvar, int64_t out_size, int64_t out_member_stride) {
     const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16;
     const int k_last = (int)(k < 32 ? k : 32); /* k < 32: one short k block */
     const int64_t strips = (rows + 31) / 32, items = batch * strips;
+    int failed = 0;
 #pragma omp parallel num_threads(threads)
     {
         /* tiles 0-3: fp32 accumulators (2 row halves x 2 column tiles); 4-5: x; 6-7: w */
@@ -207,6 +210,11 @@ void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int
             const uint16_t *a = x + b * x_batch_stride + row0 * k;
             if (valid < 32) {
                 if (!tail) tail = (uint16_t *)malloc((size_t)32 * k * 2);
+                if (!tail) {
+#pragma omp atomic write
+                    failed = 1;
+                    continue;
+                }
                 memset(tail, 0, (size_t)32 * k * 2);
                 memcpy(tail, a, (size_t)valid * k * 2);
                 a = tail;
@@ -260,4 +268,5 @@ void mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int
         _tile_release();
         free(tail);
     }
+    return failed ? -1 : 0; /* -1: no memory for a short last strip (its rows were not written) */
 }
