@@ -22,8 +22,8 @@ from mbexplore.config import MbexploreWarning
 from mbexplore.models import kernels
 
 PLANNING_KERNELS = ("auto", "torch")
-"""``planner.kernel``: "auto" runs bf16 CPU planning's hidden layers in the native AMX
-kernel where it can be built (:class:`FoldedBiasEnsemble`); "torch" never does."""
+"""``planner.kernel``: "auto" runs bf16 CPU planning's layers in the native AMX kernel
+where it can be built (:class:`FoldedBiasEnsemble`); "torch" never does."""
 
 ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 _INPLACE = {
@@ -357,7 +357,8 @@ def _warn_kernel_fallback(status: kernels.KernelStatus) -> None:
         _KERNEL_FALLBACK_WARNED = True
         warnings.warn(KernelFallbackWarning(
             f"planner.kernel=auto: this CPU has AMX, but the fused bf16 layer is unavailable ({status.reason}); "
-            "planning runs torch's kernels, ~1.5x slower (planner.kernel=torch says so and silences this)"), stacklevel=4)
+            "planning runs torch's kernels instead, 1.7-1.9x slower per step where measured (planner.kernel=torch "
+            "asks for that and silences this)"), stacklevel=4)
 
 
 FOLD_ALIGN = 32
@@ -397,11 +398,12 @@ class FoldedBiasEnsemble:
     of after it, so the outputs agree with the unfolded copy to the dtype's rounding,
     not bit for bit. Rebuilt after every training (``DynamicsModel.weights_changed``).
 
-    With ``kernel="auto"``, bf16 on a CPU with AMX runs each hidden layer as the fused
-    native kernel of :mod:`mbexplore.models.kernels` (matmul and SiLU / ReLU in one
-    pass, the activation taken on the fp32 sums before one rounding to bf16) where it
-    can be built here; ``kernel="torch"`` always runs torch's ``bmm`` and activation.
-    :attr:`uses_amx_kernel` says which.
+    With ``kernel="auto"``, bf16 on a CPU with AMX runs every layer in the fused native
+    kernel of :mod:`mbexplore.models.kernels` where it can be built here: a hidden layer
+    is the matmul and SiLU / ReLU in one pass, the activation taken on the fp32 sums
+    before one rounding to bf16; the head returns its fp32 sums, and the log-variance
+    clamp is one native fp32 pass. ``kernel="torch"`` always runs torch's ``bmm`` and
+    activation. :attr:`uses_amx_kernel` says which.
 
     Args:
         ensemble: the trained fp32 ensemble.
