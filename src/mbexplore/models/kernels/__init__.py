@@ -1,7 +1,10 @@
 """Optional native kernels for planning, compiled on first use and cached.
 
-:func:`amx_bf16_layer` is the one kernel so far: a bf16 hidden layer (matmul and
-activation fused, see ``amx_bf16_layer.c``) for CPUs with AMX-BF16 and AVX512-BF16.
+One native library so far, ``amx_bf16_layer.c``, for CPUs with AMX-BF16 and
+AVX512-BF16: :func:`amx_bf16_layer` (a bf16 hidden layer, matmul and activation
+fused), :func:`amx_bf16_head` (the output head's fp32 sums) and :func:`soft_clamp`
+(the log-variance clamp in one pass), which bf16 planning runs
+(:class:`~mbexplore.models.ensemble.FoldedBiasEnsemble`).
 It is compiled with the system C compiler (``$CC``, else ``cc``) into
 ``$MBEXPLORE_CACHE_DIR`` (default ``~/.cache/mbexplore``) the first time a process
 asks for it, and loaded with ctypes. Where any part is missing (another CPU or OS,
