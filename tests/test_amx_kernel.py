@@ -353,3 +353,10 @@ def test_a_copy_made_where_the_kernel_is_missing_runs_torchs_path(monkeypatch):
         mean, logvar = fallback(x)
     torch.testing.assert_close(mean.float(), want_mean, rtol=0, atol=0.02 * want_mean.abs().max().item())
     torch.testing.assert_close(logvar.float(), want_logvar, rtol=0, atol=0.07)
+
+
+def test_supported_shapes():
+    """k: even, and below 32 (one short block) or a multiple of 32; n: a multiple of 16. No empty
+    tiles (a zero-width tile configuration would fault)."""
+    assert kernels.supports_shape(8, 224) and kernels.supports_shape(224, 16) and kernels.supports_shape(2, 32)
+    assert not any(kernels.supports_shape(k, n) for k, n in ((0, 16), (32, 0), (7, 16), (40, 16), (32, 24)))

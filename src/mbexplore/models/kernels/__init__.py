@@ -169,7 +169,7 @@ def pack_weight(weight: torch.Tensor) -> torch.Tensor:
 
 
 def supports_shape(k: int, n: int) -> bool:
-    return k % 2 == 0 and (k < 32 or k % 32 == 0) and n % 16 == 0
+    return k >= 2 and k % 2 == 0 and (k < 32 or k % 32 == 0) and n >= 16 and n % 16 == 0  # k, n = 0: no tile
 
 
 def amx_bf16_layer(x: torch.Tensor, packed: torch.Tensor, n: int, activation: str = "silu", ones_column: int = -1,
