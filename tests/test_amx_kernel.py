@@ -44,8 +44,8 @@ def test_layer_equals_the_fp32_layer_rounded_once(activation, batch, rows, k, n)
     want = _reference(x, weight, activation, ones)
     assert got.shape == (batch, rows, n) and got.dtype == torch.bfloat16
     # fp32 sums in another order (absolute errors ~1e-6, which decide the rounding of values
-    # near zero), and SiLU with a ~1e-6 relative error: one bf16 ulp (at most 2^-7 relative)
-    # on a few values, equal elsewhere.
+    # near zero), and SiLU with a < 6e-5 relative error (~0.3% of values round the other way):
+    # one bf16 ulp (at most 2^-7 relative) on a few values, equal elsewhere.
     diff = (got.float() - want.float()).abs()
     assert torch.all(diff <= want.float().abs() * 2.0 ** -7 + 1e-4), diff.max()
     assert (diff > 0).float().mean().item() < 0.01
@@ -240,6 +240,29 @@ def test_soft_clamp_matches_torchs_on_a_strided_slice():
     torch.testing.assert_close(got, soft_clamp_logvar(raw, low, high), rtol=0, atol=2e-5)
     # A soft clamp: past its upper bound by at most exp(-(high - low)) (< 1.7e-4 here), as torch's.
     assert torch.all(got >= low - 1e-6) and torch.all(got <= high + 1.7e-4)
+
+
+@needs_kernel
+def test_silu_is_within_one_ulp_of_the_correctly_rounded_value_over_its_whole_range():
+    """SiLU alone: a k = 2 layer whose weight passes x through exactly, on x from -200 to 200
+    (where sigmoid saturates both ways) and at +-inf, against fp64 SiLU rounded to bf16."""
+    x = torch.cat([torch.linspace(-200.0, 200.0, 16_000), torch.linspace(-8.0, 8.0, 16_000)]).bfloat16()
+    x = torch.cat([x, torch.tensor([float("inf"), float("-inf")], dtype=torch.bfloat16)])
+    rows = x.numel()
+    inputs = torch.stack([x, torch.zeros_like(x)], dim=-1).unsqueeze(0)  # (1, rows, 2)
+    weight = torch.zeros(1, 2, 16)
+    weight[0, 0, :] = 1.0
+    got = kernels.amx_bf16_layer(inputs, kernels.pack_weight(weight), 16, "silu")[0, :, 0].float()
+    want = F.silu(x.double()).bfloat16().float()
+    finite = torch.isfinite(x)
+    # at most one bf16 unit in the last place; below x ~ -87, where SiLU is under 1e-36, it may be 0
+    ulp = (want[finite].abs() * 2.0 ** -7).clamp(min=1e-36)
+    assert torch.all((got[finite] - want[finite]).abs() <= ulp)
+    # the 14-bit reciprocal's error (< 6e-5) turns the rounding of values within it of a rounding
+    # boundary: 1.4% of these inputs here (torch's bf16 layer rounds twice, and differs more)
+    assert (got[finite] != want[finite]).float().mean().item() < 0.03
+    # torch's values at the infinities: silu(inf) = inf, silu(-inf) = -inf * 0 = NaN
+    assert got[-2] == float("inf") and torch.isnan(got[-1])
 
 
 @needs_kernel

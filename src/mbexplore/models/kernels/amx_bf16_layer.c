@@ -7,12 +7,14 @@
  * exact exp and a division. That pass took more time than the matmul (46% of an
  * exploration planning step against 34%). Here the activation is applied to each
  * 32 x 32 block of fp32 accumulators while it is in L1, before the one rounding to
- * bf16, with a short exp and a reciprocal (relative error ~1e-6, far below bf16's
- * 2^-9), so the pre-activations never reach memory.
+ * bf16, with a short exp and a 14-bit reciprocal (relative error < 6e-5, far below
+ * bf16's 2^-9), so the pre-activations never reach memory. Each block's epilogue runs
+ * between the next block's tile products.
  *
  * What it computes differs from torch's bf16 layer only in rounding: torch rounds
  * the matmul's fp32 sum to bf16 and then rounds SiLU of that; this rounds SiLU of
- * the fp32 sum once (closer to an fp32 forward; see tests/test_amx_kernel.py).
+ * the fp32 sum once, to within one unit in the last place of the correctly rounded
+ * value (closer to an fp32 forward; see tests/test_amx_kernel.py).
  * Every output is computed by one thread in a fixed order, so results do not
  * depend on the thread count.
  *
@@ -38,6 +40,7 @@
 
 enum { ACT_NONE = 0, ACT_SILU = 1, ACT_RELU = 2 };
 
+
 /* Linux grants the AMX tile state per process on request; 0 on success. */
 int mbx_request_amx(void) { return (int)syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA); }
 
@@ -47,25 +50,28 @@ typedef struct {
     uint8_t rows[16];
 } tile_config;
 
-/* x * sigmoid(x) = x / (1 + 2^t), t = -x log2(e) = n + f with n integer, |f| <= 1/2. */
+/* x * sigmoid(x) = x / (1 + 2^t), t = -x log2(e) = n + f with n integer, |f| <= 1/2.
+ *
+ * Short on purpose: the result is rounded to bf16 (relative half-ulp 2^-9), and this is the cost
+ * of a hidden layer that AMX does not share (9 cycles per 16 values here against 12 with a degree-5
+ * 2^f, a clamp on both sides and a Newton step). Relative error < 6e-5 (the 14-bit reciprocal's);
+ * rounded to bf16 it differs from the correctly rounded SiLU in ~0.3% of values, by one unit in the
+ * last place. n by the 1.5 * 2^23 rounding trick (add, subtract), not a rounding instruction. Only
+ * t >= -126 is clamped (x large and positive: 2^t would be subnormal; sigmoid is 1 there); for
+ * x large and negative, 2^t overflows to +inf in the scalef and x / inf = -0, as it should. */
 static inline __m512 silu16(__m512 x) {
-    __m512 t = _mm512_mul_ps(x, _mm512_set1_ps(-1.44269504088896341f));
-    /* |t| <= 126 keeps 2^t finite and normal; sigmoid is then 0 or 1 to fp32 precision */
-    t = _mm512_max_ps(_mm512_min_ps(t, _mm512_set1_ps(126.0f)), _mm512_set1_ps(-126.0f));
-    __m512 n = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const __m512 round_magic = _mm512_set1_ps(12582912.0f); /* 1.5 * 2^23 */
+    __m512 t = _mm512_max_ps(_mm512_mul_ps(x, _mm512_set1_ps(-1.44269504088896341f)), _mm512_set1_ps(-126.0f));
+    __m512 n = _mm512_sub_ps(_mm512_add_ps(t, round_magic), round_magic);
     __m512 f = _mm512_sub_ps(t, n);
-    /* 2^f by its Taylor series in f ln 2 to degree 5 (relative error < 2e-6 on |f| <= 1/2) */
-    __m512 p = _mm512_set1_ps(1.3333558e-3f);
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.6181291e-3f));
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.5504109e-2f));
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(2.4022651e-1f));
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(6.9314718e-1f));
+    /* 2^f to degree 4, fitted for relative error on |f| <= 1/2 (< 3e-6) */
+    __m512 p = _mm512_set1_ps(9.582840e-3f);
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.590643e-2f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(2.4024099e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(6.9312419e-1f));
     p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
     __m512 d = _mm512_add_ps(_mm512_scalef_ps(p, n), _mm512_set1_ps(1.0f));
-    /* 1 / d: a 14-bit estimate and one Newton step */
-    __m512 r = _mm512_rcp14_ps(d);
-    r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
-    return _mm512_mul_ps(x, r);
+    return _mm512_mul_ps(x, _mm512_rcp14_ps(d));
 }
 
 /* exp(y) for y <= 0 (down to where it is 0 in fp32), by the same 2^t split as silu16. */
@@ -133,49 +139,111 @@ static inline __m512 activate(__m512 v, int act) {
     return v;
 }
 
-/* Rows [0, valid) of a 16 x 32 block held as two 16 x 16 fp32 tiles. */
-static inline void store_pair(const float *c0, const float *c1, uint16_t *out, int64_t out_stride, int valid,
-                              int act, uint32_t ones_mask) {
-    const __m512i ones = _mm512_set1_epi16(0x3F80); /* bf16 1.0 */
-    for (int r = 0; r < valid; r++) {
-        __m512 lo = activate(_mm512_load_ps(c0 + 16 * r), act), hi = activate(_mm512_load_ps(c1 + 16 * r), act);
-        __m512i v = (__m512i)_mm512_cvtne2ps_pbh(hi, lo);
-        if (ones_mask) v = _mm512_mask_mov_epi16(v, ones_mask, ones);
-        _mm512_storeu_si512((void *)(out + r * out_stride), v);
-    }
+/* One row of a 16 x 32 block held as two 16 x 16 fp32 tiles (c0, c1: the row in each), activated and
+ * rounded to bf16; ones_mask sets the folded bias's ones column. */
+static inline void store_pair_row(const float *c0, const float *c1, uint16_t *out, int act, uint32_t ones_mask) {
+    __m512 lo = activate(_mm512_load_ps(c0), act), hi = activate(_mm512_load_ps(c1), act);
+    __m512i v = (__m512i)_mm512_cvtne2ps_pbh(hi, lo);
+    if (ones_mask) v = _mm512_mask_mov_epi16(v, ones_mask, _mm512_set1_epi16(0x3F80)); /* bf16 1.0 */
+    _mm512_storeu_si512((void *)out, v);
 }
 
 /* The same for a 16 x 16 block (the last one when n / 16 is odd). */
-static inline void store_single(const float *c0, uint16_t *out, int64_t out_stride, int valid, int act,
-                                uint16_t ones_mask) {
-    const __m256i ones = _mm256_set1_epi16(0x3F80);
-    for (int r = 0; r < valid; r++) {
-        __m256i v = (__m256i)_mm512_cvtneps_pbh(activate(_mm512_load_ps(c0 + 16 * r), act));
-        if (ones_mask) v = _mm256_mask_mov_epi16(v, ones_mask, ones);
-        _mm256_storeu_si256((__m256i *)(out + r * out_stride), v);
-    }
+static inline void store_single_row(const float *c0, uint16_t *out, int act, uint16_t ones_mask) {
+    __m256i v = (__m256i)_mm512_cvtneps_pbh(activate(_mm512_load_ps(c0), act));
+    if (ones_mask) v = _mm256_mask_mov_epi16(v, ones_mask, _mm256_set1_epi16(0x3F80));
+    _mm256_storeu_si256((__m256i *)out, v);
 }
 
-/* Rows [0, valid) of the head's 16 x 16 fp32 tile of columns [col0, col0 + 16): those below out_size
- * to mean, those in [out_size, 2 out_size) to logvar (rows out_size apart). The mean's columns sit
- * in their own lanes; the log-variance's are moved down by a lane permutation where the tile
- * starts among the mean's columns (a compressing store is several times slower). */
-static inline void store_head(const float *c0, float *mean, float *logvar, int64_t out_size, int64_t col0,
-                              int valid) {
+/* Where the output head's 16 x 16 fp32 tile of columns [col0, col0 + 16) goes: those below out_size
+ * to mean, those in [out_size, 2 out_size) to logvar. The mean's columns sit in their own lanes; the
+ * log-variance's are moved down by a lane permutation where the tile starts among the mean's
+ * columns (a compressing store is several times slower). */
+typedef struct {
+    float *mean, *logvar; /* the strip's first row, at the tile's first mean / logvar column */
+    __mmask16 to_mean, to_logvar;
+    int shift;
+    __m512i down;
+} head_tile;
+
+static inline head_tile head_tile_at(float *mean, float *logvar, int64_t out_size, int64_t col0) {
+    head_tile h;
     const int64_t mean_lanes = out_size > col0 ? (out_size - col0 < 16 ? out_size - col0 : 16) : 0;
     const int64_t shift = out_size > col0 ? out_size - col0 : 0; /* lanes before the first logvar column */
     const int64_t first = col0 > out_size ? col0 - out_size : 0;  /* its logvar column */
     int64_t logvar_lanes = 16 - shift;
     if (logvar_lanes > out_size - first) logvar_lanes = out_size - first;
     if (logvar_lanes < 0) logvar_lanes = 0;
-    const __mmask16 to_mean = (__mmask16)((1u << mean_lanes) - 1u), to_logvar = (__mmask16)((1u << logvar_lanes) - 1u);
-    const __m512i down = _mm512_add_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
-                                          _mm512_set1_epi32((int)(shift & 15)));
-    float *m = mean + col0, *l = logvar + first;
-    for (int r = 0; r < valid; r++) {
-        __m512 v = _mm512_load_ps(c0 + 16 * r);
-        if (to_mean) _mm512_mask_storeu_ps(m + r * out_size, to_mean, v);
-        if (to_logvar) _mm512_mask_storeu_ps(l + r * out_size, to_logvar, shift ? _mm512_permutexvar_ps(down, v) : v);
+    h.to_mean = (__mmask16)((1u << mean_lanes) - 1u);
+    h.to_logvar = (__mmask16)((1u << logvar_lanes) - 1u);
+    h.shift = (int)(shift & 15);
+    h.down = _mm512_add_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                              _mm512_set1_epi32(h.shift));
+    h.mean = mean + col0;
+    h.logvar = logvar + first;
+    return h;
+}
+
+/* Row r of a head tile (c0: its fp32 sums), rows out_size apart in mean and logvar. */
+static inline void store_head_row(const float *c0, const head_tile *h, int64_t out_size, int r) {
+    __m512 v = _mm512_load_ps(c0);
+    if (h->to_mean) _mm512_mask_storeu_ps(h->mean + r * out_size, h->to_mean, v);
+    if (h->to_logvar)
+        _mm512_mask_storeu_ps(h->logvar + r * out_size, h->to_logvar, h->shift ? _mm512_permutexvar_ps(h->down, v) : v);
+}
+
+/* A computed 32 x 32 (or 32 x 16) block waiting for its epilogue: its fp32 sums, stored from tiles
+ * 0-3 (256 floats each: rows 0-15 of columns 0-15 and 16-31, then rows 16-31 of the same), and where
+ * they go. The epilogue runs while the next block's tile products do (see mbx_amx_layer). */
+typedef struct {
+    const float *acc;
+    int top, bottom; /* valid rows among the first and the second 16 */
+    int pair;        /* 32 columns (two tiles) or 16 */
+    int act;
+    uint16_t *out; /* a hidden layer's: the block's first output; NULL for the head */
+    int64_t out_stride;
+    uint32_t ones_mask;
+    head_tile head[2]; /* the head's, one per column tile */
+    int64_t out_size;
+} pending_block;
+
+/* Rows [r0, r1) of a hidden layer's block, with the activation and the width as constants so each
+ * combination gets its own loop with the constants in registers. */
+static inline __attribute__((always_inline)) void finish_hidden(const pending_block *p, int r0, int r1, const int act,
+                                                                const int pair) {
+    for (int half = 0; half < 2; half++) {
+        const int lo = r0 > 16 * half ? r0 : 16 * half;
+        const int valid_end = 16 * half + (half ? p->bottom : p->top);
+        const int hi = r1 < valid_end ? r1 : valid_end;
+        for (int r = lo; r < hi; r++) {
+            const float *c0 = p->acc + 512 * half + 16 * (r - 16 * half);
+            if (pair) store_pair_row(c0, c0 + 256, p->out + r * p->out_stride, act, p->ones_mask);
+            else store_single_row(c0, p->out + r * p->out_stride, act, (uint16_t)p->ones_mask);
+        }
+    }
+}
+
+/* Rows [r0, r1) of the block's 32. */
+static inline void finish_rows(const pending_block *p, int r0, int r1) {
+    if (p->out) {
+        if (p->act == ACT_SILU) {
+            if (p->pair) finish_hidden(p, r0, r1, ACT_SILU, 1);
+            else finish_hidden(p, r0, r1, ACT_SILU, 0);
+        } else if (p->act == ACT_RELU) {
+            if (p->pair) finish_hidden(p, r0, r1, ACT_RELU, 1);
+            else finish_hidden(p, r0, r1, ACT_RELU, 0);
+        } else {
+            if (p->pair) finish_hidden(p, r0, r1, ACT_NONE, 1);
+            else finish_hidden(p, r0, r1, ACT_NONE, 0);
+        }
+        return;
+    }
+    for (int r = r0; r < r1; r++) { /* the output head */
+        const int lower = r >= 16, rr = r - 16 * lower;
+        if (rr >= (lower ? p->bottom : p->top)) continue;
+        const float *c0 = p->acc + (lower ? 512 : 0) + 16 * rr;
+        store_head_row(c0, &p->head[0], p->out_size, r);
+        if (p->pair) store_head_row(c0 + 256, &p->head[1], p->out_size, r);
     }
 }
 
@@ -201,7 +269,17 @@ int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int6
         for (int t = 4; t < 6; t++) { cfg.rows[t] = 16; cfg.colsb[t] = (uint16_t)(2 * k_last); }
         for (int t = 6; t < 8; t++) { cfg.rows[t] = (uint8_t)(k_last / 2); cfg.colsb[t] = 64; }
         _tile_loadconfig(&cfg);
-        float acc[4][256] __attribute__((aligned(64)));
+        /* Two buffers of a block's sums: the epilogue of one block reads one while the next
+         * block's sums are stored into the other. */
+        float acc[2][1024] __attribute__((aligned(64)));
+        int cur = 0, have_pending = 0;
+        pending_block pending;
+        memset(&pending, 0, sizeof pending);
+        /* The epilogue of the previous block runs in slices between the tile products of the
+         * present one, so the AVX-512 units (activation, rounding, stores) can work while AMX
+         * does. The epilogue is about half of a hidden layer's time: the first layer (k = 8, next
+         * to no matmul) takes half as long as a hidden one (k = 224). */
+        const int slice = (int)((32 + k_blocks - 1) / k_blocks);
         uint16_t *tail = NULL; /* a zero-padded copy of a last strip shorter than 32 rows */
 #pragma omp for schedule(static)
         for (int64_t item = 0; item < items; item++) {
@@ -224,6 +302,7 @@ int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int6
             const int64_t head_offset = b * out_member_stride + row0 * out_size;
             for (int64_t nt = 0; nt < n_tiles; nt += 2) {
                 const int pair = nt + 1 < n_tiles;
+                int done = 0; /* rows of the pending block's epilogue run so far */
                 _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
                 for (int64_t kb = 0; kb < k_blocks; kb++) {
                     _tile_loadd(4, a + kb * 32, k * 2);
@@ -236,35 +315,42 @@ int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int6
                         _tile_dpbf16ps(1, 4, 7);
                         _tile_dpbf16ps(3, 5, 7);
                     }
+                    if (have_pending && done < 32) {
+                        const int end = done + slice < 32 ? done + slice : 32;
+                        finish_rows(&pending, done, end);
+                        done = end;
+                    }
+                }
+                if (have_pending && done < 32) finish_rows(&pending, done, 32);
+                float *c = acc[cur];
+                _tile_stored(0, c, 64);
+                _tile_stored(2, c + 512, 64);
+                if (pair) {
+                    _tile_stored(1, c + 256, 64);
+                    _tile_stored(3, c + 768, 64);
                 }
                 const int64_t col0 = nt * 16;
-                const int top = valid < 16 ? valid : 16, bottom = valid - top;
-                _tile_stored(0, acc[0], 64);
-                _tile_stored(2, acc[2], 64);
+                pending.acc = c;
+                pending.top = valid < 16 ? valid : 16;
+                pending.bottom = valid - pending.top;
+                pending.pair = pair;
+                pending.act = act;
                 if (mean) { /* the output head: plain fp32 sums, its real columns only */
-                    float *m = mean + head_offset, *l = logvar + head_offset;
-                    const int64_t below = 16 * out_size; /* the strip's second 16 rows */
-                    store_head(acc[0], m, l, out_size, col0, top);
-                    if (bottom > 0) store_head(acc[2], m + below, l + below, out_size, col0, bottom);
-                    if (pair) {
-                        _tile_stored(1, acc[1], 64);
-                        _tile_stored(3, acc[3], 64);
-                        store_head(acc[1], m, l, out_size, col0 + 16, top);
-                        if (bottom > 0) store_head(acc[3], m + below, l + below, out_size, col0 + 16, bottom);
-                    }
-                } else if (pair) {
-                    _tile_stored(1, acc[1], 64);
-                    _tile_stored(3, acc[3], 64);
-                    const uint32_t mask = ones_col >= col0 && ones_col < col0 + 32 ? 1u << (ones_col - col0) : 0u;
-                    store_pair(acc[0], acc[1], o + col0, n, top, act, mask);
-                    if (bottom > 0) store_pair(acc[2], acc[3], o + 16 * n + col0, n, bottom, act, mask);
+                    pending.out = NULL;
+                    pending.out_size = out_size;
+                    pending.head[0] = head_tile_at(mean + head_offset, logvar + head_offset, out_size, col0);
+                    if (pair) pending.head[1] = head_tile_at(mean + head_offset, logvar + head_offset, out_size, col0 + 16);
                 } else {
-                    const uint16_t mask = ones_col >= col0 && ones_col < col0 + 16 ? (uint16_t)(1u << (ones_col - col0)) : 0;
-                    store_single(acc[0], o + col0, n, top, act, mask);
-                    if (bottom > 0) store_single(acc[2], o + 16 * n + col0, n, bottom, act, mask);
+                    pending.out = o + col0;
+                    pending.out_stride = n;
+                    const int64_t width = pair ? 32 : 16;
+                    pending.ones_mask = ones_col >= col0 && ones_col < col0 + width ? 1u << (ones_col - col0) : 0u;
                 }
+                have_pending = 1;
+                cur ^= 1;
             }
         }
+        if (have_pending) finish_rows(&pending, 0, 32);
         _tile_release();
         free(tail);
     }
