@@ -243,6 +243,23 @@ def test_soft_clamp_matches_torchs_on_a_strided_slice():
 
 
 @needs_kernel
+@pytest.mark.parametrize("columns", [1, 4, 5, 16, 18, 33])
+def test_soft_clamp_of_contiguous_rows_matches_torchs_for_any_row_length(columns):
+    """Contiguous rows go through the kernel as one flat array with the bounds repeating every
+    lcm(columns, 16) values: each value must still get its own column's bounds."""
+    from mbexplore.models.ensemble import soft_clamp_logvar
+
+    gen = torch.Generator().manual_seed(columns)
+    rows = 5 * 701  # not a multiple of 16 values for most row lengths: a short last vector
+    raw = torch.randn(rows, columns, generator=gen) * 6
+    low = -3.0 - torch.rand(columns, generator=gen) * 5
+    high = torch.rand(columns, generator=gen)
+    got = kernels.soft_clamp(raw, low, high)
+    torch.testing.assert_close(got, soft_clamp_logvar(raw, low, high), rtol=0, atol=2e-5)
+    assert torch.equal(kernels.soft_clamp(raw[:1], low, high), got[:1])  # one row
+
+
+@needs_kernel
 def test_silu_is_within_one_ulp_of_the_correctly_rounded_value_over_its_whole_range():
     """SiLU alone: a k = 2 layer whose weight passes x through exactly, on x from -200 to 200
     (where sigmoid saturates both ways) and at +-inf, against fp64 SiLU rounded to bf16."""
@@ -280,6 +297,11 @@ def test_nan_stays_nan_as_in_torch():
     raw = torch.tensor([[0.0, nan, -50.0, 50.0]])
     clamped = kernels.soft_clamp(raw, torch.full((4,), -10.0), torch.full((4,), 0.5))
     assert torch.isnan(clamped[0, 1]) and not torch.isnan(clamped[0, [0, 2, 3]]).any()
+    # the sampling pass: a NaN log-variance gives a NaN sample (exp's clamp keeps it)
+    mean = torch.zeros(1, 4)
+    sample = kernels.sample_next_obs(mean, raw, torch.tensor([0]), torch.ones(1, 4), mean, torch.ones(4, dtype=torch.bool),
+                                     torch.full((4,), -10.0), torch.full((4,), 0.5))
+    assert torch.isnan(sample[0, 1]) and not torch.isnan(sample[0, [0, 2, 3]]).any()
 
 
 @needs_kernel
@@ -306,6 +328,15 @@ def test_wrappers_refuse_tensors_the_kernel_cannot_take():
         kernels.amx_bf16_head(x, packed, 16, 4, out=(shared, shared))
     with pytest.raises(ValueError, match="fp32 CPU"):
         kernels.soft_clamp(torch.zeros(3, 4), torch.zeros(4).bfloat16(), torch.zeros(4))
+    dealing = torch.arange(10)
+    with pytest.raises(ValueError, match="I <= 8"):
+        kernels.gather_model_input(torch.zeros(10, 9), torch.zeros(9), torch.ones(9), dealing, 8)
+    with pytest.raises(ValueError, match="int64"):
+        kernels.gather_model_input(torch.zeros(10, 4), torch.zeros(4), torch.ones(4), dealing.int(), 8)
+    rows = torch.zeros(10, 4)
+    with pytest.raises(ValueError, match="shapes must be"):
+        kernels.sample_next_obs(rows, rows, dealing, torch.zeros(9, 4), rows, torch.ones(4, dtype=torch.bool),
+                                torch.zeros(4), torch.ones(4))
 
 
 def test_loader_reports_a_home_less_user(monkeypatch):
@@ -383,3 +414,55 @@ def test_supported_shapes():
     tiles (a zero-width tile configuration would fault)."""
     assert kernels.supports_shape(8, 224) and kernels.supports_shape(224, 16) and kernels.supports_shape(2, 32)
     assert not any(kernels.supports_shape(k, n) for k, n in ((0, 16), (32, 0), (7, 16), (40, 16), (32, 24)))
+
+
+@needs_kernel
+def test_gather_model_input_equals_the_torch_path_bit_for_bit():
+    """Normalize, pad to the dealt slots, deal, round to bf16, ones: DynamicsModel.step's torch ops."""
+    gen = torch.Generator().manual_seed(8)
+    rows, in_size, width, members = 703, 7, 8, 5
+    raw = torch.randn(rows, in_size, generator=gen) * 4 + 2
+    mean, std = torch.randn(1, in_size, generator=gen), torch.rand(1, in_size, generator=gen) + 0.1
+    group = -(-rows // members)
+    dealing = torch.cat([torch.randperm(rows, generator=gen), torch.arange(rows, group * members)])
+    dealing = dealing[torch.randperm(dealing.numel(), generator=gen)]
+    got = kernels.gather_model_input(raw, mean, std, dealing, width)
+    x = (raw - mean) / std
+    x = torch.cat([x, x.new_zeros(group * members - rows, in_size)]).index_select(0, dealing)
+    want = F.pad(x.to(torch.bfloat16), (0, width - in_size), value=1.0)
+    assert got.shape == (group * members, width) and torch.equal(got, want)
+    wide = kernels.gather_model_input(raw, mean, std, dealing, 40)  # a k past 32, two vectors a row
+    assert torch.equal(wide, F.pad(x.to(torch.bfloat16), (0, 40 - in_size), value=1.0))
+
+
+@needs_kernel
+@pytest.mark.parametrize("num_elites,particles,propagation", [
+    (5, 700, "random_model"),   # groups of 140
+    (3, 701, "random_model"),   # elites out of order, and padding slots
+    (5, 703, "fixed_model"),
+])
+def test_dealt_step_in_the_kernel_matches_the_torch_ops_on_the_same_forward(monkeypatch, num_elites, particles,
+                                                                           propagation):
+    """DynamicsModel.step's native branch against its torch branch on the same AMX forward:
+    the same random draws, and the same values but for exp's last bits."""
+    from mbexplore.models.dynamics import DynamicsModel
+
+    gen = torch.Generator().manual_seed(num_elites + particles)
+    obs_dim, action_dim = 6, 2
+    ensemble = GaussianEnsemble(obs_dim + action_dim, obs_dim, hidden_size=64, num_hidden_layers=2)
+    model = DynamicsModel(ensemble, obs_dim, action_dim, lambda o: o, no_delta_dims=(1,), num_elites=num_elites,
+                          propagation=propagation)
+    model.elites = torch.tensor([4, 0, 2]) if num_elites == 3 else model.elites
+    model.normalizer.fit(torch.randn(500, obs_dim + action_dim, generator=gen) * 3 + 1)
+    model.set_planning_dtype(torch.bfloat16)
+    assert model._kernel_deals()
+    obs = torch.randn(particles, obs_dim, generator=gen)
+    action = torch.rand(particles, action_dim, generator=gen) * 2 - 1
+    fixed = model.draw_assignment(particles, gen) if propagation == "fixed_model" else None
+    with torch.inference_mode():
+        native, _ = model.step(obs, action, torch.Generator().manual_seed(3), assignment=fixed)
+        monkeypatch.setattr(DynamicsModel, "_kernel_deals", lambda self: False)
+        via_torch, _ = model.step(obs, action, torch.Generator().manual_seed(3), assignment=fixed)
+    assert native.shape == (particles, obs_dim) and torch.isfinite(native).all()
+    torch.testing.assert_close(native, via_torch, rtol=1e-6, atol=1e-6)
+    assert not torch.equal(native[:, 1], obs[:, 1])  # a no-delta dim is predicted, not added to

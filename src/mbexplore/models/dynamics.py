@@ -25,6 +25,7 @@ import math
 import torch
 from torch import nn
 
+from mbexplore.models import kernels
 from mbexplore.models.ensemble import EnsembleLinear, FoldedBiasEnsemble, ForwardWorkspace, GaussianEnsemble
 from mbexplore.models.normalizer import Normalizer
 from mbexplore.tasks.base import ObsTransform
@@ -319,6 +320,8 @@ class DynamicsModel(nn.Module):
             mean, logvar = mean_all[member, group], self._planning_logvar(raw_logvar_all[member, group])
             if with_disagreement:
                 disagreement = self.disagreement_of(mean_all).repeat_interleave(repeats)
+        elif self._kernel_deals():
+            return self._kernel_dealt_step(obs, action, assignment, generator), None
         else:
             x = self.model_input(obs, action)
             padded = assignment.numel()
@@ -336,6 +339,30 @@ class DynamicsModel(nn.Module):
         noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         prediction = mean + torch.exp(0.5 * logvar) * noise
         return self.to_next_obs(obs, prediction), disagreement
+
+    def _kernel_deals(self) -> bool:
+        """Whether a dealt model step runs end to end natively (:meth:`_kernel_dealt_step`)."""
+        ensemble = self._planning_ensemble
+        return getattr(ensemble, "uses_amx_kernel", False) and kernels.sample_step_supports(self.obs_dim)
+
+    def _kernel_dealt_step(
+        self, obs: torch.Tensor, action: torch.Tensor, assignment: torch.Tensor, generator: torch.Generator
+    ) -> torch.Tensor:
+        """:meth:`step`'s dealt branch with the AMX kernel, in three native calls instead of
+        ~15 torch ops: the input normalized, dealt and rounded to bf16 in one pass
+        (:func:`~mbexplore.models.kernels.gather_model_input`), the members' layers, and the
+        clamp, the sample and the delta in one pass back to particle order
+        (:func:`~mbexplore.models.kernels.sample_next_obs`). The same random draws in the same
+        order as the torch branch; the same values but for exp's last bits. (N, O) -> (N, O)."""
+        ensemble = self._planning_ensemble
+        n, padded = obs.shape[0], assignment.numel()
+        h = kernels.gather_model_input(self.raw_input(obs, action), self.normalizer.mean, self.normalizer.std,
+                                       assignment, ensemble.input_width)
+        mean, raw_logvar = ensemble.kernel_forward_padded(h.view(self.num_elites, padded // self.num_elites, -1),
+                                                          self._elite_members(), workspace=self._planning_workspace)
+        noise = torch.randn((n, self.obs_dim), generator=generator, dtype=torch.float32)
+        return kernels.sample_next_obs(mean.view(padded, self.obs_dim), raw_logvar.view(padded, self.obs_dim), assignment,
+                                       noise, obs.float(), self.delta_mask, ensemble._min_logvar32, ensemble._max_logvar32)
 
     def disagreement_of(self, member_means: torch.Tensor) -> torch.Tensor:
         """Eq. 3.1: unbiased variance across members of the predicted means, averaged over dims.

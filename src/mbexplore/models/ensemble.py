@@ -525,14 +525,28 @@ class FoldedBiasEnsemble:
         forward) is padded and read once. ``outputs``: two fp32 (B', N, out) views to
         write the mean and raw log-variance into (see :func:`kernels.amx_bf16_head`).
         """
-        batch, rows = x.shape[0], x.shape[1]
-        padding = self.weights[0].shape[1] - self.in_size
-        if batch > 1 and x.stride(0) == 0:
-            h = F.pad(x[0].to(self.dtype), (0, padding), value=1.0).unsqueeze(0).expand(batch, -1, -1)
+        padding = self.input_width - self.in_size
+        if x.shape[0] > 1 and x.stride(0) == 0:
+            h = F.pad(x[0].to(self.dtype), (0, padding), value=1.0).unsqueeze(0).expand(x.shape[0], -1, -1)
         else:
             h = F.pad(x.to(self.dtype), (0, padding), value=1.0)
+        return self.kernel_forward_padded(h, members, workspace, outputs)
+
+    @property
+    def input_width(self) -> int:
+        """Columns of the first layer's input: ``in_size``, the ones column, and padding to the kernel's k."""
+        return self.weights[0].shape[1]
+
+    def kernel_forward_padded(
+        self, h: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None,
+        outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The AMX kernel's forward from a first-layer input already in bf16 with its ones
+        column: h (B', N, :attr:`input_width`) -> mean, raw log-variance (B', N, out) in fp32
+        (as :func:`mbexplore.models.kernels.gather_model_input` makes it)."""
+        batch, rows = h.shape[0], h.shape[1]
         packed = self._packed if members is None else [p[members] for p in self._packed]
-        buffers = workspace.pair(batch * rows * self.widest_layer, self.dtype, x.device) if workspace else None
+        buffers = workspace.pair(batch * rows * self.widest_layer, self.dtype, h.device) if workspace else None
         for i, (weight, ones) in enumerate(zip(self.weights[:-1], self.ones_columns)):
             width = weight.shape[-1]
             out = None if buffers is None else buffers[i % 2][: batch * rows * width].view(batch, rows, width)

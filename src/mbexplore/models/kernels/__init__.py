@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -27,10 +28,12 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("amx_bf16_layer.c")
-CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-fopenmp", "-mavx512f", "-mavx512bw", "-mavx512vl",
-          "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
+CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-fopenmp", "-ffp-contract=off", "-mavx512f", "-mavx512bw",
+          "-mavx512vl", "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
 """-fopenmp: the kernel's threads come from libgomp, the OpenMP runtime torch's CPU
-wheels load under the same soname, so both share one pool of already-running threads."""
+wheels load under the same soname, so both share one pool of already-running threads.
+-ffp-contract=off: a multiply and an add written apart stay apart (rounded twice, as torch's
+elementwise ops do); the fused multiply-adds the kernel wants are written as such."""
 
 REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")
 ACTIVATION_CODES = {"none": 0, "silu": 1, "relu": 2}
@@ -141,6 +144,10 @@ def _try_load() -> KernelStatus:
     library.mbx_amx_layer.restype = ctypes.c_int
     library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_soft_clamp.restype = None
+    library.mbx_gather_input.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, i64, ctypes.c_int]
+    library.mbx_gather_input.restype = None
+    library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
+    library.mbx_sample_step.restype = ctypes.c_int
     _library = library
     return KernelStatus(True, "compiled and loaded", target, cpu_supported=True)
 
@@ -221,9 +228,9 @@ def amx_bf16_head(x: torch.Tensor, packed: torch.Tensor, n: int, out_size: int,
     return mean, logvar
 
 
-def _check(code: int) -> None:
+def _check(code: int, what: str = "the AMX layer could not allocate its buffer for a short last row strip") -> None:
     if code != 0:
-        raise MemoryError("the AMX layer could not allocate its buffer for a short last row strip")
+        raise MemoryError(what)
 
 
 def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
@@ -251,6 +258,78 @@ def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torc
     _library.mbx_soft_clamp(flat_rows.data_ptr(), rows, flat_rows.stride(0) if rows > 1 else columns, columns,
                             low.data_ptr(), high.data_ptr(), out.data_ptr(), torch.get_num_threads())
     return out
+
+
+def gather_model_input(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, assignment: torch.Tensor,
+                       width: int) -> torch.Tensor:
+    """The first layer's bf16 input for a dealt model step, in one native pass.
+
+    raw: (N, I) fp32 unnormalized model inputs (``DynamicsModel.raw_input``); mean, std: (I,) or
+    (1, I), the normalizer's; assignment: (P,) int64, a dealing of the N particles padded to P
+    slots (``DynamicsModel.draw_assignment``). Returns (P, width) bf16: row j holds
+    ``(raw[p] - mean) / std`` for particle ``p = assignment[j]`` (zeros for a padding slot,
+    ``p >= N``), then 1.0 up to ``width`` (the folded bias's ones column), as the torch path's
+    normalize, zero padding, ``index_select`` and ``FoldedBiasEnsemble`` padding give it.
+    """
+    if _library is None:
+        raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
+    rows, in_size = raw.shape
+    if raw.dtype != torch.float32 or raw.device.type != "cpu" or not in_size <= width:
+        raise ValueError(f"raw must be fp32 CPU (N, I) with I <= {width} (got {tuple(raw.shape)}, {raw.dtype})")
+    if assignment.dtype != torch.int64 or assignment.dim() != 1:
+        raise ValueError("assignment must be a 1-d int64 tensor")
+    raw = raw.contiguous()
+    mean = mean.detach().reshape(-1).float().contiguous()
+    std = std.detach().reshape(-1).float().contiguous()
+    if mean.numel() != in_size or std.numel() != in_size:
+        raise ValueError(f"mean and std must have {in_size} values")
+    assignment = assignment.contiguous()
+    out = torch.empty(assignment.numel(), width, dtype=torch.bfloat16)
+    _library.mbx_gather_input(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),
+                              mean.data_ptr(), std.data_ptr(), out.data_ptr(), width, torch.get_num_threads())
+    return out
+
+
+def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: torch.Tensor, noise: torch.Tensor,
+                    obs: torch.Tensor, delta_mask: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """The sampling half of a dealt model step, in one native pass: (N, O) next observations.
+
+    mean, raw_logvar: (P, O) fp32, the members' outputs on the dealt rows (grouped order,
+    P = padded slots); assignment: (P,) int64, which particle each row is (>= N: padding);
+    noise, obs: (N, O) fp32 in particle order; delta_mask: (O,) bool; low, high: (O,) the
+    soft clamp's bounds. For particle p on row j: ``mean[j] + exp(0.5 clamp(raw[j])) * noise[p]``,
+    plus ``obs[p]`` on the delta dims (``DynamicsModel.step`` and ``to_next_obs``).
+    """
+    if _library is None:
+        raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
+    padded, out_size = mean.shape
+    rows = obs.shape[0]
+    tensors = (mean, raw_logvar, noise, obs, low, high)
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in tensors):
+        raise ValueError("sample_next_obs takes fp32 CPU tensors")
+    if (raw_logvar.shape != (padded, out_size) or noise.shape != (rows, out_size) or obs.shape != (rows, out_size)
+            or assignment.shape != (padded,) or assignment.dtype != torch.int64 or delta_mask.shape != (out_size,)):
+        raise ValueError(f"shapes must be (P, O) for mean and raw_logvar, (N, O) for noise and obs, (P,) int64 for "
+                         f"assignment and (O,) for delta_mask (got P={padded}, O={out_size}, N={rows})")
+    if padded * out_size >= 2**31:
+        raise ValueError("sample_next_obs indexes with 32 bits: P x O must be < 2^31")
+    mean, raw_logvar, noise, obs, assignment = (t.contiguous() for t in (mean, raw_logvar, noise, obs, assignment))
+    mask = delta_mask.to(torch.uint8).contiguous()
+    low = low.detach().reshape(-1).float().contiguous()
+    high = high.detach().reshape(-1).float().contiguous()
+    out = torch.empty(rows, out_size, dtype=torch.float32)
+    code = _library.mbx_sample_step(mean.data_ptr(), raw_logvar.data_ptr(), out_size, assignment.data_ptr(), padded,
+                                    rows, noise.data_ptr(), obs.data_ptr(), mask.data_ptr(), low.data_ptr(),
+                                    high.data_ptr(), out.data_ptr(), torch.get_num_threads())
+    if code == -2:
+        raise ValueError(f"sample_next_obs needs lcm(O, 16) <= 4096 (O = {out_size})")
+    _check(code, "sample_next_obs could not allocate its table of rows")
+    return out
+
+
+def sample_step_supports(out_size: int) -> bool:
+    """Whether :func:`sample_next_obs` takes rows of ``out_size`` values (lcm with 16 at most 4096)."""
+    return 0 < out_size and math.lcm(out_size, 16) <= 4096
 
 
 def _check_layer_inputs(x: torch.Tensor, packed: torch.Tensor, n: int) -> None:

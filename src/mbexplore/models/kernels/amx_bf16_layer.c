@@ -74,9 +74,12 @@ static inline __m512 silu16(__m512 x) {
     return _mm512_mul_ps(x, _mm512_rcp14_ps(d));
 }
 
-/* exp(y) for y <= 0 (down to where it is 0 in fp32), by the same 2^t split as silu16. */
-static inline __m512 exp_nonpositive16(__m512 y) {
-    __m512 t = _mm512_max_ps(_mm512_mul_ps(y, _mm512_set1_ps(1.44269504088896341f)), _mm512_set1_ps(-150.0f));
+/* exp(y) by the same 2^t split as silu16, to degree 6 (relative error < 1e-7); t is clamped to
+ * [-150, 128], where 2^t is 0 and +inf in fp32, so the rounding below never sees an infinity. */
+static inline __m512 exp16(__m512 y) {
+    __m512 t = _mm512_mul_ps(y, _mm512_set1_ps(1.44269504088896341f));
+    /* max / min return their second operand when either is NaN: t second keeps a NaN */
+    t = _mm512_min_ps(_mm512_set1_ps(128.0f), _mm512_max_ps(_mm512_set1_ps(-150.0f), t));
     __m512 n = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     __m512 f = _mm512_sub_ps(t, n);
     __m512 p = _mm512_set1_ps(1.535336188319500e-4f); /* 2^f to degree 6: relative error < 1e-7 */
@@ -92,7 +95,7 @@ static inline __m512 exp_nonpositive16(__m512 y) {
 /* softplus(y) = max(y, 0) + log1p(exp(-|y|)); log1p(e) = 2 atanh(s) with s = e / (2 + e) in
  * [0, 1/3], by its series to s^11 (error < 1e-7). */
 static inline __m512 softplus16(__m512 y) {
-    __m512 e = exp_nonpositive16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(y)));
+    __m512 e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(y)));
     __m512 d = _mm512_add_ps(e, _mm512_set1_ps(2.0f));
     __m512 r = _mm512_rcp14_ps(d);
     r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
@@ -120,8 +123,30 @@ static inline __m512 soft_clamp16(__m512 raw, __m512 lo, __m512 hi) {
  */
 void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t cols, const float *lo,
                     const float *hi, float *out, int threads) {
+    const int64_t total = rows * cols;
+    if (total <= 0) return;
+    /* Contiguous rows are one flat array: 16 values per vector whatever the row length (a row at a
+     * time, the planner's 4-value rows filled a quarter of each vector). The bounds then repeat with
+     * period lcm(cols, 16), a multiple of 16, so each vector's bounds are one aligned slice. */
+    int64_t period = 16;
+    while (period % cols) period += 16;
+    if ((raw_stride == cols || rows == 1) && period <= 4096) {
+        float lo_rep[4096] __attribute__((aligned(64))), hi_rep[4096] __attribute__((aligned(64)));
+        for (int64_t i = 0; i < period; i++) lo_rep[i] = lo[i % cols], hi_rep[i] = hi[i % cols];
+        const int64_t vectors = (total + 15) / 16;
+#pragma omp parallel for num_threads(total >= 65536 ? threads : 1) schedule(static)
+        for (int64_t v = 0; v < vectors; v++) {
+            const int64_t f = 16 * v, left = total - f;
+            const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+            const int64_t phase = f % period;
+            __m512 y = soft_clamp16(_mm512_maskz_loadu_ps(m, raw + f), _mm512_load_ps(lo_rep + phase),
+                                    _mm512_load_ps(hi_rep + phase));
+            _mm512_mask_storeu_ps(out + f, m, y);
+        }
+        return;
+    }
     const int64_t blocks = (cols + 15) / 16;
-#pragma omp parallel for num_threads(rows * cols >= 65536 ? threads : 1) schedule(static)
+#pragma omp parallel for num_threads(total >= 65536 ? threads : 1) schedule(static)
     for (int64_t r = 0; r < rows; r++) {
         for (int64_t b = 0; b < blocks; b++) {
             const int64_t c0 = 16 * b, left = cols - c0;
@@ -131,6 +156,95 @@ void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t 
             _mm512_mask_storeu_ps(out + r * cols + c0, m, y);
         }
     }
+}
+
+/*
+ * The planner's model input for one model step, dealt to the members (DynamicsModel.step):
+ * out[j] = bf16((raw[p] - mean) / std) with p = assignment[j], then 1.0 in columns [in_size, k)
+ * (the folded bias's ones column; the columns after it meet zero weights). A padding slot
+ * (p >= n) gets zeros before its ones, as the torch path's zero rows. raw: (n, in_size), out:
+ * (padded, k) contiguous, in_size <= k.
+ */
+void mbx_gather_input(const float *raw, int64_t n, int64_t in_size, const int64_t *assignment, int64_t padded,
+                      const float *mean, const float *std, uint16_t *out, int64_t k, int threads) {
+#pragma omp parallel for num_threads(padded * k >= 65536 ? threads : 1) schedule(static)
+    for (int64_t j = 0; j < padded; j++) {
+        const int64_t p = assignment[j];
+        uint16_t *row = out + j * k;
+        for (int64_t c0 = 0; c0 < k; c0 += 16) {
+            const int64_t width = k - c0 < 16 ? k - c0 : 16;
+            const int64_t inside = in_size - c0 <= 0 ? 0 : (in_size - c0 < 16 ? in_size - c0 : 16);
+            const __mmask16 in_mask = (__mmask16)((1u << inside) - 1u);
+            __m512 v = _mm512_setzero_ps();
+            if (p < n && inside) {
+                /* the same fp32 subtraction and division as Normalizer.normalize */
+                v = _mm512_div_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(in_mask, raw + p * in_size + c0),
+                                                _mm512_maskz_loadu_ps(in_mask, mean + c0)),
+                                  _mm512_mask_loadu_ps(_mm512_set1_ps(1.0f), in_mask, std + c0));
+            }
+            v = _mm512_mask_mov_ps(_mm512_set1_ps(1.0f), in_mask, v);
+            __m256i b = (__m256i)_mm512_cvtneps_pbh(v);
+            _mm256_mask_storeu_epi16(row + c0, (__mmask16)((1u << width) - 1u), b);
+        }
+    }
+}
+
+/*
+ * The sampling half of a model step (DynamicsModel.step, random or fixed dealing), in one pass:
+ * for particle p, dealt to grouped row j (assignment[j] = p),
+ *     logvar = soft_clamp(raw[j]),  prediction = mean[j] + exp(0.5 logvar) * noise[p],
+ *     next[p] = obs[p] + prediction where delta_mask, else prediction,
+ * the torch path's operations in its order (exp differs by < 1e-7 relative). mean, raw:
+ * (padded, out_size) grouped rows; noise, obs, next: (n, out_size) particles, contiguous.
+ * The values are taken 16 at a time in the particles' flat order, the grouped rows' values
+ * gathered (the planner's 4-value rows would fill a quarter of a vector each). Needs
+ * lcm(out_size, 16) <= 4096 and padded * out_size < 2^31. Returns -1 when out of memory.
+ */
+int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const int64_t *assignment,
+                    int64_t padded, int64_t n, const float *noise, const float *obs, const uint8_t *delta_mask,
+                    const float *lo, const float *hi, float *next, int threads) {
+    const int64_t total = n * out_size;
+    if (total <= 0) return 0;
+    int64_t period = 16;
+    while (period % out_size) period += 16;
+    if (period > 4096) return -2;
+    int32_t *slot = (int32_t *)malloc((size_t)n * sizeof(int32_t));
+    if (!slot) return -1;
+    for (int64_t j = 0; j < padded; j++)
+        if (assignment[j] < n) slot[assignment[j]] = (int32_t)j;
+    int32_t particle_of[4096] __attribute__((aligned(64))), column_of[4096] __attribute__((aligned(64)));
+    float lo_rep[4096] __attribute__((aligned(64))), hi_rep[4096] __attribute__((aligned(64)));
+    uint16_t delta_of[256]; /* one mask per 16-value phase */
+    for (int64_t i = 0; i < period; i++) {
+        particle_of[i] = (int32_t)(i / out_size), column_of[i] = (int32_t)(i % out_size);
+        lo_rep[i] = lo[i % out_size], hi_rep[i] = hi[i % out_size];
+    }
+    for (int64_t ph = 0; ph < period / 16; ph++) {
+        uint16_t m = 0;
+        for (int i = 0; i < 16; i++) m |= (uint16_t)((delta_mask[(16 * ph + i) % out_size] ? 1u : 0u) << i);
+        delta_of[ph] = m;
+    }
+    const __m512i stride = _mm512_set1_epi32((int32_t)out_size);
+    const int64_t vectors = (total + 15) / 16;
+#pragma omp parallel for num_threads(total >= 32768 ? threads : 1) schedule(static)
+    for (int64_t v = 0; v < vectors; v++) {
+        const int64_t f = 16 * v, left = total - f, phase = f % period;
+        const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+        const __m512i particle = _mm512_add_epi32(_mm512_set1_epi32((int32_t)((f - phase) / out_size)),
+                                                  _mm512_load_si512((const void *)(particle_of + phase)));
+        const __m512i row = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, particle, slot, 4);
+        const __m512i at = _mm512_add_epi32(_mm512_mullo_epi32(row, stride),
+                                            _mm512_load_si512((const void *)(column_of + phase)));
+        const __m512 mu = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, at, mean, 4);
+        const __m512 r = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, at, raw, 4);
+        const __m512 logvar = soft_clamp16(r, _mm512_load_ps(lo_rep + phase), _mm512_load_ps(hi_rep + phase));
+        const __m512 sd = exp16(_mm512_mul_ps(logvar, _mm512_set1_ps(0.5f)));
+        const __m512 prediction = _mm512_add_ps(mu, _mm512_mul_ps(sd, _mm512_maskz_loadu_ps(m, noise + f)));
+        const __m512 with_obs = _mm512_add_ps(_mm512_maskz_loadu_ps(m, obs + f), prediction);
+        _mm512_mask_storeu_ps(next + f, m, _mm512_mask_mov_ps(prediction, (__mmask16)delta_of[phase / 16], with_obs));
+    }
+    free(slot);
+    return 0;
 }
 
 static inline __m512 activate(__m512 v, int act) {
