@@ -466,3 +466,49 @@ def test_dealt_step_in_the_kernel_matches_the_torch_ops_on_the_same_forward(monk
     assert native.shape == (particles, obs_dim) and torch.isfinite(native).all()
     torch.testing.assert_close(native, via_torch, rtol=1e-6, atol=1e-6)
     assert not torch.equal(native[:, 1], obs[:, 1])  # a no-delta dim is predicted, not added to
+
+
+@needs_kernel
+@pytest.mark.parametrize("rows,in_width,hidden,out_size,broadcast", [
+    (1403, 8, [224, 224, 224], 4, False),  # the cart-pole planner's shapes, a short last strip
+    (101, 26, [224, 96], 18, True),         # one input for all members (the all-member forward)
+    (5, 64, [96], 3, False),                # fewer rows than a strip; one hidden layer
+])
+def test_forward_in_one_call_equals_the_layers_one_by_one(rows, in_width, hidden, out_size, broadcast):
+    """amx_bf16_forward runs each strip through all layers before the next, in one parallel
+    region: the same arithmetic in the same order as the layer calls, so the same bits."""
+    gen = torch.Generator().manual_seed(rows)
+    members = 5
+    x = torch.randn(1 if broadcast else members, rows, in_width, generator=gen).bfloat16()
+    x = x.expand(members, -1, -1) if broadcast else x
+    widths = [*hidden, -(-2 * out_size // 16) * 16]
+    packed, k = [], in_width
+    for n in widths:
+        packed.append(kernels.pack_weight((torch.randn(members, k, n, generator=gen) * k ** -0.5).bfloat16()))
+        k = n
+    ones = [n - 5 for n in hidden]
+    h = x
+    for weights, n, one in zip(packed[:-1], hidden, ones):
+        h = kernels.amx_bf16_layer(h, weights, n, "silu", one)
+    want_mean, want_logvar = kernels.amx_bf16_head(h, packed[-1], widths[-1], out_size)
+    mean, logvar = kernels.amx_bf16_forward(x, packed, widths, ones, "silu", out_size)
+    assert mean.shape == (members, rows, out_size) and torch.isfinite(mean).all()
+    assert torch.equal(mean, want_mean) and torch.equal(logvar, want_logvar)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one_thread = kernels.amx_bf16_forward(x, packed, widths, ones, "silu", out_size)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one_thread[0], mean) and torch.equal(one_thread[1], logvar)
+
+
+@needs_kernel
+def test_forward_refuses_layers_that_do_not_chain():
+    x = torch.zeros(2, 10, 8, dtype=torch.bfloat16)
+    first = kernels.pack_weight(torch.zeros(2, 8, 32))
+    head = kernels.pack_weight(torch.zeros(2, 64, 16))  # expects k = 64, the layer gives 32
+    with pytest.raises(ValueError, match="shapes do not fit"):
+        kernels.amx_bf16_forward(x, [first, head], [32, 16], [3], "silu", 4)
+    with pytest.raises(ValueError, match="one entry per layer"):
+        kernels.amx_bf16_forward(x, [first, head], [32, 16], [], "silu", 4)

@@ -544,15 +544,14 @@ class FoldedBiasEnsemble:
         """The AMX kernel's forward from a first-layer input already in bf16 with its ones
         column: h (B', N, :attr:`input_width`) -> mean, raw log-variance (B', N, out) in fp32
         (as :func:`mbexplore.models.kernels.gather_model_input` makes it)."""
-        batch, rows = h.shape[0], h.shape[1]
-        packed = self._packed if members is None else [p[members] for p in self._packed]
-        buffers = workspace.pair(batch * rows * self.widest_layer, self.dtype, h.device) if workspace else None
-        for i, (weight, ones) in enumerate(zip(self.weights[:-1], self.ones_columns)):
-            width = weight.shape[-1]
-            out = None if buffers is None else buffers[i % 2][: batch * rows * width].view(batch, rows, width)
-            h = kernels.amx_bf16_layer(h, packed[i], width, self._kernel_activation, ones, out=out)
-        head = self._packed_head if members is None else self._packed_head[members]
-        return kernels.amx_bf16_head(h, head, self._head_width, self.out_size, out=outputs)
+        packed = [*self._packed, self._packed_head]
+        if members is not None:
+            packed = [p[members] for p in packed]
+        # One native call for all layers, depth first (its activations never reach memory, so
+        # the workspace's buffers are not needed).
+        widths = [w.shape[-1] for w in self.weights[:-1]] + [self._head_width]
+        return kernels.amx_bf16_forward(h, packed, widths, list(self.ones_columns), self._kernel_activation,
+                                        self.out_size, out=outputs)
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
         """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`: with torch's kernels in ``dtype``

@@ -144,6 +144,9 @@ def _try_load() -> KernelStatus:
     library.mbx_amx_layer.restype = ctypes.c_int
     library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_soft_clamp.restype = None
+    library.mbx_amx_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
+                                        ptr, ptr, i64, i64]
+    library.mbx_amx_forward.restype = ctypes.c_int
     library.mbx_gather_input.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, i64, ctypes.c_int]
     library.mbx_gather_input.restype = None
     library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
@@ -211,20 +214,58 @@ def amx_bf16_head(x: torch.Tensor, packed: torch.Tensor, n: int, out_size: int,
     """
     _check_layer_inputs(x, packed, n)
     batch, rows, _ = x.shape
+    mean, logvar = _head_outputs(batch, rows, n, out_size, out)
+    _check(_library.mbx_amx_layer(x.data_ptr(), _member_stride(x), batch, rows, x.shape[2], packed.data_ptr(), n,
+                                  None, 0, -1, torch.get_num_threads(), mean.data_ptr(), logvar.data_ptr(), out_size,
+                                  mean.stride(0)))
+    return mean, logvar
+
+
+def _head_outputs(batch: int, rows: int, n: int, out_size: int,
+                  out: tuple[torch.Tensor, torch.Tensor] | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The head's two fp32 outputs: ``out`` checked, or new ones."""
     if not 0 < 2 * out_size <= n:
         raise ValueError(f"2 x out_size must be in 1..{n} (got out_size={out_size})")
     if out is None:
-        out = (torch.empty(batch, rows, out_size), torch.empty(batch, rows, out_size))
-    mean, logvar = out
+        return torch.empty(batch, rows, out_size), torch.empty(batch, rows, out_size)
+    mean = out[0]
     for t in out:
         if (t.shape != (batch, rows, out_size) or t.dtype != torch.float32 or t.device.type != "cpu"
                 or (out_size > 1 and t.stride(2) != 1) or (rows > 1 and t.stride(1) != out_size)
                 or t.stride(0) != mean.stride(0) or (batch > 1 and t.stride(0) < rows * out_size)):
             raise ValueError(f"head outputs must be fp32 CPU ({batch}, {rows}, {out_size}) tensors with rows "
                              f"{out_size} apart and one member stride of at least rows x {out_size}")
-    _check(_library.mbx_amx_layer(x.data_ptr(), _member_stride(x), batch, rows, x.shape[2], packed.data_ptr(), n,
-                                  None, 0, -1, torch.get_num_threads(), mean.data_ptr(), logvar.data_ptr(), out_size,
-                                  mean.stride(0)))
+    return out
+
+
+def amx_bf16_forward(x: torch.Tensor, packed: list[torch.Tensor], widths: list[int], ones_columns: list[int],
+                     activation: str, out_size: int,
+                     out: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The whole forward in one native call: every hidden layer (:func:`amx_bf16_layer`) and the
+    head (:func:`amx_bf16_head`), each 32-row strip of a member through all of them before the
+    next (its activations stay in the core's L1; no layer's output goes to memory).
+
+    x: (B, N, k) bf16 as :func:`amx_bf16_layer` takes it; packed: the hidden layers' packed
+    weights and the head's last; widths: their n (the head's zero-padded to a multiple of 16);
+    ones_columns: the hidden layers'. Returns mean and raw log-variance, (B, N, out_size) fp32,
+    into ``out`` as :func:`amx_bf16_head` takes it. The same values as the layers one by one.
+    """
+    if len(packed) != len(widths) or len(ones_columns) != len(packed) - 1 or not packed:
+        raise ValueError("packed and widths need one entry per layer (the head last), ones_columns one per hidden layer")
+    _check_layer_inputs(x, packed[0], widths[0])
+    batch, rows, _ = x.shape
+    for weights, k, n in zip(packed[1:], widths[:-1], widths[1:]):
+        _check_packed(weights, batch, k, n, x)
+    mean, logvar = _head_outputs(batch, rows, widths[-1], out_size, out)
+    layers = len(packed) - 1
+    ks = [x.shape[2], *widths[:-1]]
+    pointers = (ctypes.c_void_p * len(packed))(*(w.data_ptr() for w in packed))
+    int64s = ctypes.c_int64 * len(packed)
+    _check(_library.mbx_amx_forward(x.data_ptr(), _member_stride(x), batch, rows, layers, pointers, int64s(*ks),
+                                    int64s(*widths), (ctypes.c_int64 * max(layers, 1))(*ones_columns),
+                                    ACTIVATION_CODES[activation], torch.get_num_threads(), mean.data_ptr(),
+                                    logvar.data_ptr(), out_size, mean.stride(0)),
+           "the AMX forward could not allocate its strip buffers")
     return mean, logvar
 
 
@@ -336,13 +377,21 @@ def _check_layer_inputs(x: torch.Tensor, packed: torch.Tensor, n: int) -> None:
     batch, rows, k = x.shape
     if _library is None:
         raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
-    if x.dtype != torch.bfloat16 or packed.dtype != torch.bfloat16 or x.device.type != "cpu" or packed.device.type != "cpu":
+    if x.dtype != torch.bfloat16 or x.device.type != "cpu":
         raise ValueError("the AMX layer takes bf16 CPU tensors")
-    if not supports_shape(k, n) or packed.shape != (batch, -(-k // 32), n // 16, 16, 16, 2):
-        raise ValueError(f"shapes do not fit the AMX layer: x {tuple(x.shape)}, packed {tuple(packed.shape)}, n={n}")
+    _check_packed(packed, batch, k, n, x)
     member_stride = x.stride(0)
     if x.stride(2) != 1 or x.stride(1) != k or (member_stride not in (0, rows * k) and batch > 1):
         raise ValueError("the AMX layer needs x contiguous per member (member stride 0 or rows * k)")
+
+
+def _check_packed(packed: torch.Tensor, batch: int, k: int, n: int, x: torch.Tensor) -> None:
+    """A layer's packed (k, n) weights for ``batch`` members; x only names the input in the message."""
+    if packed.dtype != torch.bfloat16 or packed.device.type != "cpu":
+        raise ValueError("the AMX layer takes bf16 CPU tensors")
+    if not supports_shape(k, n) or packed.shape != (batch, -(-k // 32), n // 16, 16, 16, 2):
+        raise ValueError(f"shapes do not fit the AMX layer: x {tuple(x.shape)}, packed {tuple(packed.shape)}, "
+                         f"k={k}, n={n}")
     if not packed.is_contiguous():
         raise ValueError("packed weights must be contiguous")
 

@@ -361,8 +361,118 @@ static inline void finish_rows(const pending_block *p, int r0, int r1) {
     }
 }
 
+/* The tile configuration for a layer whose last k block has k_last values (k < 32: its only one).
+ * Tiles 0-3: fp32 accumulators (2 row halves x 2 column tiles); 4-5: x; 6-7: w. Loading a
+ * configuration zeroes every tile. */
+static void configure_tiles(int k_last) {
+    tile_config cfg;
+    memset(&cfg, 0, sizeof cfg);
+    cfg.palette_id = 1;
+    for (int t = 0; t < 4; t++) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
+    for (int t = 4; t < 6; t++) { cfg.rows[t] = 16; cfg.colsb[t] = (uint16_t)(2 * k_last); }
+    for (int t = 6; t < 8; t++) { cfg.rows[t] = (uint8_t)(k_last / 2); cfg.colsb[t] = 64; }
+    /* GCC 12 drops the stores above (it does not see ldtilecfg read all 64 bytes): the barrier
+     * makes them happen first. Without it the tiles stay unconfigured (SIGILL, or a #GP). */
+    __asm__ volatile("" : : "r"(&cfg) : "memory");
+    _tile_loadconfig(&cfg);
+}
+
+/* A thread's state between blocks: two buffers of a block's sums (the epilogue of one block reads
+ * one while the next block's sums are stored into the other) and the block whose epilogue is due. */
+typedef struct {
+    float acc[2][1024] __attribute__((aligned(64)));
+    int cur, have_pending;
+    pending_block pending;
+} block_pipeline;
+
+static void finish_pending(block_pipeline *pipe) {
+    if (pipe->have_pending) finish_rows(&pipe->pending, 0, 32);
+    pipe->have_pending = 0;
+}
+
 /*
- * The layer for all members. ones_col >= 0 sets that output column to 1 after the
+ * One 32-row strip (its first `valid` rows real; a: 32 rows of k, k apart) through one member's
+ * layer w (packed, k x n): a hidden layer into o (32 rows, o_stride apart), or with o NULL the
+ * head into mean / logvar (the strip's first row; rows out_size apart). The tiles must be
+ * configured for k. The epilogue of each 32-column block runs in slices between the next
+ * block's tile products, so the AVX-512 units (activation, rounding, stores) can work while AMX
+ * does; the last block's is left pending in `pipe`. The epilogue is about half of a hidden
+ * layer's time: a first layer (k = 8, next to no matmul) takes half as long as a hidden one
+ * (k = 224).
+ */
+static void strip_layer(const uint16_t *a, int64_t k, const uint16_t *w, int64_t n, int valid, int act,
+                        int64_t ones_col, uint16_t *o, int64_t o_stride, float *mean, float *logvar,
+                        int64_t out_size, block_pipeline *pipe) {
+    const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16;
+    const int slice = (int)((32 + k_blocks - 1) / k_blocks);
+    for (int64_t nt = 0; nt < n_tiles; nt += 2) {
+        const int pair = nt + 1 < n_tiles;
+        int done = 0; /* rows of the pending block's epilogue run so far */
+        _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
+        for (int64_t kb = 0; kb < k_blocks; kb++) {
+            _tile_loadd(4, a + kb * 32, k * 2);
+            _tile_loadd(5, a + 16 * k + kb * 32, k * 2);
+            _tile_loadd(6, w + (kb * n_tiles + nt) * 512, 64);
+            _tile_dpbf16ps(0, 4, 6);
+            _tile_dpbf16ps(2, 5, 6);
+            if (pair) {
+                _tile_loadd(7, w + (kb * n_tiles + nt + 1) * 512, 64);
+                _tile_dpbf16ps(1, 4, 7);
+                _tile_dpbf16ps(3, 5, 7);
+            }
+            if (pipe->have_pending && done < 32) {
+                const int end = done + slice < 32 ? done + slice : 32;
+                finish_rows(&pipe->pending, done, end);
+                done = end;
+            }
+        }
+        if (pipe->have_pending && done < 32) finish_rows(&pipe->pending, done, 32);
+        float *c = pipe->acc[pipe->cur];
+        _tile_stored(0, c, 64);
+        _tile_stored(2, c + 512, 64);
+        if (pair) {
+            _tile_stored(1, c + 256, 64);
+            _tile_stored(3, c + 768, 64);
+        }
+        const int64_t col0 = nt * 16;
+        pending_block *p = &pipe->pending;
+        p->acc = c;
+        p->top = valid < 16 ? valid : 16;
+        p->bottom = valid - p->top;
+        p->pair = pair;
+        p->act = act;
+        if (!o) { /* the output head: plain fp32 sums, its real columns only */
+            p->out = NULL;
+            p->out_size = out_size;
+            p->head[0] = head_tile_at(mean, logvar, out_size, col0);
+            if (pair) p->head[1] = head_tile_at(mean, logvar, out_size, col0 + 16);
+        } else {
+            p->out = o + col0;
+            p->out_stride = o_stride;
+            const int64_t width = pair ? 32 : 16;
+            p->ones_mask = ones_col >= col0 && ones_col < col0 + width ? 1u << (ones_col - col0) : 0u;
+        }
+        pipe->have_pending = 1;
+        pipe->cur ^= 1;
+    }
+}
+
+/* Member b's strip starting at row0 of x: the rows themselves, or (a last strip shorter than 32)
+ * a zero-padded copy in *tail (allocated on first need; NULL when out of memory). */
+static const uint16_t *strip_input(const uint16_t *x, int64_t x_batch_stride, int64_t rows, int64_t k, int64_t b,
+                                   int64_t row0, int valid, uint16_t **tail) {
+    const uint16_t *a = x + b * x_batch_stride + row0 * k;
+    if (valid == 32) return a;
+    if (!*tail) *tail = (uint16_t *)malloc((size_t)32 * k * 2);
+    if (!*tail) return NULL;
+    memset(*tail, 0, (size_t)32 * k * 2);
+    memcpy(*tail, a, (size_t)valid * k * 2);
+    (void)rows;
+    return *tail;
+}
+
+/*
+ * One layer for all members. ones_col >= 0 sets that output column to 1 after the
  * activation (the folded bias's ones column of the next layer's input), -1 none.
  * Work items are (member, 32-row strip) pairs, shared statically among `threads`.
  */
@@ -370,103 +480,97 @@ int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int6
                    const uint16_t *packed, int64_t n, uint16_t *out, int act, int64_t ones_col, int threads,
                    float *mean, float *logvar, int64_t out_size, int64_t out_member_stride) {
     const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16;
-    const int k_last = (int)(k < 32 ? k : 32); /* k < 32: one short k block */
     const int64_t strips = (rows + 31) / 32, items = batch * strips;
     int failed = 0;
 #pragma omp parallel num_threads(threads)
     {
-        /* tiles 0-3: fp32 accumulators (2 row halves x 2 column tiles); 4-5: x; 6-7: w */
-        tile_config cfg;
-        memset(&cfg, 0, sizeof cfg);
-        cfg.palette_id = 1;
-        for (int t = 0; t < 4; t++) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
-        for (int t = 4; t < 6; t++) { cfg.rows[t] = 16; cfg.colsb[t] = (uint16_t)(2 * k_last); }
-        for (int t = 6; t < 8; t++) { cfg.rows[t] = (uint8_t)(k_last / 2); cfg.colsb[t] = 64; }
-        _tile_loadconfig(&cfg);
-        /* Two buffers of a block's sums: the epilogue of one block reads one while the next
-         * block's sums are stored into the other. */
-        float acc[2][1024] __attribute__((aligned(64)));
-        int cur = 0, have_pending = 0;
-        pending_block pending;
-        memset(&pending, 0, sizeof pending);
-        /* The epilogue of the previous block runs in slices between the tile products of the
-         * present one, so the AVX-512 units (activation, rounding, stores) can work while AMX
-         * does. The epilogue is about half of a hidden layer's time: the first layer (k = 8, next
-         * to no matmul) takes half as long as a hidden one (k = 224). */
-        const int slice = (int)((32 + k_blocks - 1) / k_blocks);
-        uint16_t *tail = NULL; /* a zero-padded copy of a last strip shorter than 32 rows */
+        configure_tiles((int)(k < 32 ? k : 32));
+        block_pipeline pipe;
+        memset(&pipe, 0, sizeof pipe);
+        uint16_t *tail = NULL;
 #pragma omp for schedule(static)
         for (int64_t item = 0; item < items; item++) {
             const int64_t b = item / strips, row0 = (item % strips) * 32;
             const int valid = (int)(rows - row0 < 32 ? rows - row0 : 32);
-            const uint16_t *a = x + b * x_batch_stride + row0 * k;
-            if (valid < 32) {
-                if (!tail) tail = (uint16_t *)malloc((size_t)32 * k * 2);
-                if (!tail) {
+            const uint16_t *a = strip_input(x, x_batch_stride, rows, k, b, row0, valid, &tail);
+            if (!a) {
 #pragma omp atomic write
-                    failed = 1;
-                    continue;
-                }
-                memset(tail, 0, (size_t)32 * k * 2);
-                memcpy(tail, a, (size_t)valid * k * 2);
-                a = tail;
+                failed = 1;
+                continue;
             }
             const uint16_t *w = packed + b * k_blocks * n_tiles * 512;
-            uint16_t *o = mean ? NULL : out + (b * rows + row0) * n;
             const int64_t head_offset = b * out_member_stride + row0 * out_size;
-            for (int64_t nt = 0; nt < n_tiles; nt += 2) {
-                const int pair = nt + 1 < n_tiles;
-                int done = 0; /* rows of the pending block's epilogue run so far */
-                _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
-                for (int64_t kb = 0; kb < k_blocks; kb++) {
-                    _tile_loadd(4, a + kb * 32, k * 2);
-                    _tile_loadd(5, a + 16 * k + kb * 32, k * 2);
-                    _tile_loadd(6, w + (kb * n_tiles + nt) * 512, 64);
-                    _tile_dpbf16ps(0, 4, 6);
-                    _tile_dpbf16ps(2, 5, 6);
-                    if (pair) {
-                        _tile_loadd(7, w + (kb * n_tiles + nt + 1) * 512, 64);
-                        _tile_dpbf16ps(1, 4, 7);
-                        _tile_dpbf16ps(3, 5, 7);
-                    }
-                    if (have_pending && done < 32) {
-                        const int end = done + slice < 32 ? done + slice : 32;
-                        finish_rows(&pending, done, end);
-                        done = end;
-                    }
-                }
-                if (have_pending && done < 32) finish_rows(&pending, done, 32);
-                float *c = acc[cur];
-                _tile_stored(0, c, 64);
-                _tile_stored(2, c + 512, 64);
-                if (pair) {
-                    _tile_stored(1, c + 256, 64);
-                    _tile_stored(3, c + 768, 64);
-                }
-                const int64_t col0 = nt * 16;
-                pending.acc = c;
-                pending.top = valid < 16 ? valid : 16;
-                pending.bottom = valid - pending.top;
-                pending.pair = pair;
-                pending.act = act;
-                if (mean) { /* the output head: plain fp32 sums, its real columns only */
-                    pending.out = NULL;
-                    pending.out_size = out_size;
-                    pending.head[0] = head_tile_at(mean + head_offset, logvar + head_offset, out_size, col0);
-                    if (pair) pending.head[1] = head_tile_at(mean + head_offset, logvar + head_offset, out_size, col0 + 16);
-                } else {
-                    pending.out = o + col0;
-                    pending.out_stride = n;
-                    const int64_t width = pair ? 32 : 16;
-                    pending.ones_mask = ones_col >= col0 && ones_col < col0 + width ? 1u << (ones_col - col0) : 0u;
-                }
-                have_pending = 1;
-                cur ^= 1;
-            }
+            strip_layer(a, k, w, n, valid, act, ones_col, mean ? NULL : out + (b * rows + row0) * n, n,
+                        mean ? mean + head_offset : NULL, mean ? logvar + head_offset : NULL, out_size, &pipe);
         }
-        if (have_pending) finish_rows(&pending, 0, 32);
+        finish_pending(&pipe);
         _tile_release();
         free(tail);
     }
     return failed ? -1 : 0; /* -1: no memory for a short last strip (its rows were not written) */
+}
+
+/*
+ * The whole forward, depth first: each (member, 32-row strip) goes through every hidden layer and
+ * the head before the next, its activations in two strip buffers of the thread's (32 x the widest
+ * layer, in L1), so no layer's output goes to memory and the forward is one parallel region.
+ * layers: the hidden layers; packed, k, n: layers + 1 entries (the head last), member b's weights
+ * at packed[l] + b * ceil(k[l] / 32) * n[l] / 16 * 512; ones: the hidden layers' ones columns.
+ * x and the head's outputs as for mbx_amx_layer. Returns -1 when out of memory.
+ */
+int mbx_amx_forward(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t layers,
+                    const uint16_t *const *packed, const int64_t *k, const int64_t *n, const int64_t *ones, int act,
+                    int threads, float *mean, float *logvar, int64_t out_size, int64_t out_member_stride) {
+    const int64_t strips = (rows + 31) / 32, items = batch * strips;
+    int64_t widest = 16;
+    for (int64_t l = 0; l < layers; l++) widest = n[l] > widest ? n[l] : widest;
+    int failed = 0;
+#pragma omp parallel num_threads(threads)
+    {
+        block_pipeline pipe;
+        memset(&pipe, 0, sizeof pipe);
+        uint16_t *tail = NULL;
+        uint16_t *buffers = (uint16_t *)aligned_alloc(64, (size_t)2 * 32 * widest * 2);
+        int configured = -1; /* the k_last the tiles are configured for */
+        if (!buffers) {
+#pragma omp atomic write
+            failed = 1;
+        }
+#pragma omp for schedule(static)
+        for (int64_t item = 0; item < items; item++) {
+            if (!buffers) continue;
+            const int64_t b = item / strips, row0 = (item % strips) * 32;
+            const int valid = (int)(rows - row0 < 32 ? rows - row0 : 32);
+            const uint16_t *a = strip_input(x, x_batch_stride, rows, k[0], b, row0, valid, &tail);
+            if (!a) {
+#pragma omp atomic write
+                failed = 1;
+                continue;
+            }
+            for (int64_t l = 0; l <= layers; l++) {
+                const int k_last = (int)(k[l] < 32 ? k[l] : 32);
+                if (k_last != configured) {
+                    finish_pending(&pipe); /* its sums are in memory; the new configuration zeroes the tiles */
+                    configure_tiles(k_last);
+                    configured = k_last;
+                }
+                const uint16_t *w = packed[l] + b * ((k[l] + 31) / 32) * (n[l] / 16) * 512;
+                if (l < layers) {
+                    uint16_t *o = buffers + (l % 2) * 32 * widest;
+                    strip_layer(a, k[l], w, n[l], valid, act, ones[l], o, n[l], NULL, NULL, 0, &pipe);
+                    finish_pending(&pipe); /* the next layer reads every row of this one */
+                    a = o;
+                } else {
+                    const int64_t head_offset = b * out_member_stride + row0 * out_size;
+                    strip_layer(a, k[l], w, n[l], valid, ACT_NONE, -1, NULL, 0, mean + head_offset,
+                                logvar + head_offset, out_size, &pipe);
+                }
+            }
+        }
+        finish_pending(&pipe);
+        _tile_release();
+        free(tail);
+        free(buffers);
+    }
+    return failed ? -1 : 0;
 }
