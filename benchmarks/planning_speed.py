@@ -219,9 +219,11 @@ def count_model_evaluations(case: PlanningCase) -> int:
     like any other.
     """
     ensemble = case.mpc.sampler.model._planning_ensemble
-    # Both ensembles' forward() go through forward_unclamped(); the instance
-    # attribute shadows the method for this one call.
-    inner = ensemble.forward_unclamped
+    # Every forward of torch's layers goes through forward_unclamped(); every forward of the AMX
+    # kernel through kernel_forward_padded() (the native dealt step calls it directly). The
+    # instance attribute shadows the method for this one call.
+    name = "kernel_forward_padded" if getattr(ensemble, "uses_amx_kernel", False) else "forward_unclamped"
+    inner = getattr(ensemble, name)
     count = 0
 
     def counting(x, *args, **kwargs):
@@ -229,11 +231,11 @@ def count_model_evaluations(case: PlanningCase) -> int:
         count += x.shape[0] * x.shape[1]
         return inner(x, *args, **kwargs)
 
-    ensemble.forward_unclamped = counting
+    setattr(ensemble, name, counting)
     try:
         case.act(1, record=False)
     finally:
-        del ensemble.forward_unclamped
+        delattr(ensemble, name)
     return count
 
 
