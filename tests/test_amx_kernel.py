@@ -494,6 +494,18 @@ def test_forward_in_one_call_equals_the_layers_one_by_one(rows, in_width, hidden
     mean, logvar = kernels.amx_bf16_forward(x, packed, widths, ones, "silu", out_size)
     assert mean.shape == (members, rows, out_size) and torch.isfinite(mean).all()
     assert torch.equal(mean, want_mean) and torch.equal(logvar, want_logvar)
+    # Columns past the ones column rounded up to 16 left out: zero their weights (as the
+    # planning copy's padding is), and the forward is the same without computing them.
+    computed = [-(-(one + 1) // 16) * 16 for one in ones]
+    trimmed = [p.clone() for p in packed]
+    for i, c in enumerate(computed):
+        trimmed[i][:, :, c // 16:] = 0  # this layer's column tiles from c on
+    h = x
+    for weights, n, one in zip(trimmed[:-1], hidden, ones):
+        h = kernels.amx_bf16_layer(h, weights, n, "silu", one)
+    want_trimmed = kernels.amx_bf16_head(h, trimmed[-1], widths[-1], out_size)
+    got_trimmed = kernels.amx_bf16_forward(x, trimmed, widths, ones, "silu", out_size, computed_widths=computed)
+    assert torch.equal(got_trimmed[0], want_trimmed[0]) and torch.equal(got_trimmed[1], want_trimmed[1])
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)

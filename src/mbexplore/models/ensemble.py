@@ -548,10 +548,13 @@ class FoldedBiasEnsemble:
         if members is not None:
             packed = [p[members] for p in packed]
         # One native call for all layers, depth first (its activations never reach memory, so
-        # the workspace's buffers are not needed).
+        # the workspace's buffers are not needed). Of a hidden layer's columns (224 for 200 units)
+        # only those up to its ones column, rounded up to a tile of 16 (208), are computed: the
+        # rest have zero weights, padding for the next layer's k.
         widths = [w.shape[-1] for w in self.weights[:-1]] + [self._head_width]
+        computed = [-(-(ones + 1) // 16) * 16 for ones in self.ones_columns]
         return kernels.amx_bf16_forward(h, packed, widths, list(self.ones_columns), self._kernel_activation,
-                                        self.out_size, out=outputs)
+                                        self.out_size, out=outputs, computed_widths=computed)
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
         """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`: with torch's kernels in ``dtype``

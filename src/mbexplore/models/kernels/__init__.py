@@ -144,7 +144,7 @@ def _try_load() -> KernelStatus:
     library.mbx_amx_layer.restype = ctypes.c_int
     library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_soft_clamp.restype = None
-    library.mbx_amx_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
+    library.mbx_amx_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
                                         ptr, ptr, i64, i64]
     library.mbx_amx_forward.restype = ctypes.c_int
     library.mbx_gather_input.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, i64, ctypes.c_int]
@@ -239,8 +239,8 @@ def _head_outputs(batch: int, rows: int, n: int, out_size: int,
 
 
 def amx_bf16_forward(x: torch.Tensor, packed: list[torch.Tensor], widths: list[int], ones_columns: list[int],
-                     activation: str, out_size: int,
-                     out: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                     activation: str, out_size: int, out: tuple[torch.Tensor, torch.Tensor] | None = None,
+                     computed_widths: list[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The whole forward in one native call: every hidden layer (:func:`amx_bf16_layer`) and the
     head (:func:`amx_bf16_head`), each 32-row strip of a member through all of them before the
     next (its activations stay in the core's L1; no layer's output goes to memory).
@@ -249,6 +249,9 @@ def amx_bf16_forward(x: torch.Tensor, packed: list[torch.Tensor], widths: list[i
     weights and the head's last; widths: their n (the head's zero-padded to a multiple of 16);
     ones_columns: the hidden layers'. Returns mean and raw log-variance, (B, N, out_size) fp32,
     into ``out`` as :func:`amx_bf16_head` takes it. The same values as the layers one by one.
+    ``computed_widths``: per hidden layer, how many of its columns to compute (a multiple of 16;
+    default all): the columns past it must have zero weights (padding to the next layer's k),
+    their outputs are zeros without being computed.
     """
     if len(packed) != len(widths) or len(ones_columns) != len(packed) - 1 or not packed:
         raise ValueError("packed and widths need one entry per layer (the head last), ones_columns one per hidden layer")
@@ -258,11 +261,17 @@ def amx_bf16_forward(x: torch.Tensor, packed: list[torch.Tensor], widths: list[i
         _check_packed(weights, batch, k, n, x)
     mean, logvar = _head_outputs(batch, rows, widths[-1], out_size, out)
     layers = len(packed) - 1
+    computed = list(widths[:-1]) if computed_widths is None else list(computed_widths)
+    if len(computed) != layers or any(c % 16 or not ones < c <= n
+                                      for c, n, ones in zip(computed, widths, ones_columns)):
+        raise ValueError("computed_widths: one per hidden layer, a multiple of 16 past its ones column and "
+                         f"at most its width (got {computed} for widths {widths[:-1]})")
     ks = [x.shape[2], *widths[:-1]]
     pointers = (ctypes.c_void_p * len(packed))(*(w.data_ptr() for w in packed))
     int64s = ctypes.c_int64 * len(packed)
+    per_layer = ctypes.c_int64 * max(layers, 1)
     _check(_library.mbx_amx_forward(x.data_ptr(), _member_stride(x), batch, rows, layers, pointers, int64s(*ks),
-                                    int64s(*widths), (ctypes.c_int64 * max(layers, 1))(*ones_columns),
+                                    int64s(*widths), per_layer(*computed), per_layer(*ones_columns),
                                     ACTIVATION_CODES[activation], torch.get_num_threads(), mean.data_ptr(),
                                     logvar.data_ptr(), out_size, mean.stride(0)),
            "the AMX forward could not allocate its strip buffers")

@@ -393,20 +393,21 @@ static void finish_pending(block_pipeline *pipe) {
 /*
  * One 32-row strip (its first `valid` rows real; a: 32 rows of k, k apart) through one member's
  * layer w (packed, k x n): a hidden layer into o (32 rows, o_stride apart), or with o NULL the
- * head into mean / logvar (the strip's first row; rows out_size apart). The tiles must be
+ * head into mean / logvar (the strip's first row; rows out_size apart). Only the first
+ * n_computed columns (a multiple of 16) are computed and written. The tiles must be
  * configured for k. The epilogue of each 32-column block runs in slices between the next
  * block's tile products, so the AVX-512 units (activation, rounding, stores) can work while AMX
  * does; the last block's is left pending in `pipe`. The epilogue is about half of a hidden
  * layer's time: a first layer (k = 8, next to no matmul) takes half as long as a hidden one
  * (k = 224).
  */
-static void strip_layer(const uint16_t *a, int64_t k, const uint16_t *w, int64_t n, int valid, int act,
-                        int64_t ones_col, uint16_t *o, int64_t o_stride, float *mean, float *logvar,
+static void strip_layer(const uint16_t *a, int64_t k, const uint16_t *w, int64_t n, int64_t n_computed, int valid,
+                        int act, int64_t ones_col, uint16_t *o, int64_t o_stride, float *mean, float *logvar,
                         int64_t out_size, block_pipeline *pipe) {
-    const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16;
+    const int64_t k_blocks = (k + 31) / 32, n_tiles = n / 16, computed_tiles = n_computed / 16;
     const int slice = (int)((32 + k_blocks - 1) / k_blocks);
-    for (int64_t nt = 0; nt < n_tiles; nt += 2) {
-        const int pair = nt + 1 < n_tiles;
+    for (int64_t nt = 0; nt < computed_tiles; nt += 2) {
+        const int pair = nt + 1 < computed_tiles;
         int done = 0; /* rows of the pending block's epilogue run so far */
         _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
         for (int64_t kb = 0; kb < k_blocks; kb++) {
@@ -500,7 +501,7 @@ int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int6
             }
             const uint16_t *w = packed + b * k_blocks * n_tiles * 512;
             const int64_t head_offset = b * out_member_stride + row0 * out_size;
-            strip_layer(a, k, w, n, valid, act, ones_col, mean ? NULL : out + (b * rows + row0) * n, n,
+            strip_layer(a, k, w, n, n, valid, act, ones_col, mean ? NULL : out + (b * rows + row0) * n, n,
                         mean ? mean + head_offset : NULL, mean ? logvar + head_offset : NULL, out_size, &pipe);
         }
         finish_pending(&pipe);
@@ -515,12 +516,15 @@ int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int6
  * the head before the next, its activations in two strip buffers of the thread's (32 x the widest
  * layer, in L1), so no layer's output goes to memory and the forward is one parallel region.
  * layers: the hidden layers; packed, k, n: layers + 1 entries (the head last), member b's weights
- * at packed[l] + b * ceil(k[l] / 32) * n[l] / 16 * 512; ones: the hidden layers' ones columns.
+ * at packed[l] + b * ceil(k[l] / 32) * n[l] / 16 * 512; computed, ones: the hidden layers' columns
+ * to compute (a multiple of 16 up to n[l]: those past it have zero weights, so their outputs are
+ * zeros, which the strip buffers hold from the start) and ones columns.
  * x and the head's outputs as for mbx_amx_layer. Returns -1 when out of memory.
  */
 int mbx_amx_forward(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t layers,
-                    const uint16_t *const *packed, const int64_t *k, const int64_t *n, const int64_t *ones, int act,
-                    int threads, float *mean, float *logvar, int64_t out_size, int64_t out_member_stride) {
+                    const uint16_t *const *packed, const int64_t *k, const int64_t *n, const int64_t *computed,
+                    const int64_t *ones, int act, int threads, float *mean, float *logvar, int64_t out_size,
+                    int64_t out_member_stride) {
     const int64_t strips = (rows + 31) / 32, items = batch * strips;
     int64_t widest = 16;
     for (int64_t l = 0; l < layers; l++) widest = n[l] > widest ? n[l] : widest;
@@ -532,6 +536,7 @@ int mbx_amx_forward(const uint16_t *x, int64_t x_batch_stride, int64_t batch, in
         uint16_t *tail = NULL;
         uint16_t *buffers = (uint16_t *)aligned_alloc(64, (size_t)2 * 32 * widest * 2);
         int configured = -1; /* the k_last the tiles are configured for */
+        if (buffers) memset(buffers, 0, (size_t)2 * 32 * widest * 2); /* columns past `computed` stay 0 */
         if (!buffers) {
 #pragma omp atomic write
             failed = 1;
@@ -557,12 +562,12 @@ int mbx_amx_forward(const uint16_t *x, int64_t x_batch_stride, int64_t batch, in
                 const uint16_t *w = packed[l] + b * ((k[l] + 31) / 32) * (n[l] / 16) * 512;
                 if (l < layers) {
                     uint16_t *o = buffers + (l % 2) * 32 * widest;
-                    strip_layer(a, k[l], w, n[l], valid, act, ones[l], o, n[l], NULL, NULL, 0, &pipe);
+                    strip_layer(a, k[l], w, n[l], computed[l], valid, act, ones[l], o, n[l], NULL, NULL, 0, &pipe);
                     finish_pending(&pipe); /* the next layer reads every row of this one */
                     a = o;
                 } else {
                     const int64_t head_offset = b * out_member_stride + row0 * out_size;
-                    strip_layer(a, k[l], w, n[l], valid, ACT_NONE, -1, NULL, 0, mean + head_offset,
+                    strip_layer(a, k[l], w, n[l], n[l], valid, ACT_NONE, -1, NULL, 0, mean + head_offset,
                                 logvar + head_offset, out_size, &pipe);
                 }
             }
