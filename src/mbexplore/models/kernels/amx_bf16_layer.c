@@ -167,7 +167,7 @@ void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t 
  */
 void mbx_gather_input(const float *raw, int64_t n, int64_t in_size, const int64_t *assignment, int64_t padded,
                       const float *mean, const float *std, uint16_t *out, int64_t k, int threads) {
-#pragma omp parallel for num_threads(padded * k >= 65536 ? threads : 1) schedule(static)
+#pragma omp parallel for num_threads(padded * k >= 16384 ? threads : 1) schedule(static)
     for (int64_t j = 0; j < padded; j++) {
         const int64_t p = assignment[j];
         uint16_t *row = out + j * k;
@@ -226,7 +226,7 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
     }
     const __m512i stride = _mm512_set1_epi32((int32_t)out_size);
     const int64_t vectors = (total + 15) / 16;
-#pragma omp parallel for num_threads(total >= 32768 ? threads : 1) schedule(static)
+#pragma omp parallel for num_threads(total >= 8192 ? threads : 1) schedule(static)
     for (int64_t v = 0; v < vectors; v++) {
         const int64_t f = 16 * v, left = total - f, phase = f % period;
         const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
