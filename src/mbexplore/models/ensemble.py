@@ -398,11 +398,11 @@ class FoldedBiasEnsemble:
     of after it, so the outputs agree with the unfolded copy to the dtype's rounding,
     not bit for bit. Rebuilt after every training (``DynamicsModel.weights_changed``).
 
-    With ``kernel="auto"``, bf16 on a CPU with AMX runs every layer in the fused native
-    kernel of :mod:`mbexplore.models.kernels` where it can be built here: a hidden layer
-    is the matmul and SiLU / ReLU in one pass, the activation taken on the fp32 sums
-    before one rounding to bf16; the head returns its fp32 sums, and the log-variance
-    clamp is one native fp32 pass. ``kernel="torch"`` always runs torch's ``bmm`` and
+    With ``kernel="auto"``, bf16 on a CPU with AMX runs the whole forward in one call of
+    the fused native kernel of :mod:`mbexplore.models.kernels` where it can be built here
+    (:meth:`kernel_forward_padded`): a hidden layer is the matmul and SiLU / ReLU in one
+    pass, the activation taken on the fp32 sums before one rounding to bf16; the head
+    returns its fp32 sums, and the log-variance clamp is one native fp32 pass. ``kernel="torch"`` always runs torch's ``bmm`` and
     activation. :attr:`uses_amx_kernel` says which.
 
     Args:

@@ -1,10 +1,13 @@
 """Optional native kernels for planning, compiled on first use and cached.
 
 One native library so far, ``amx_bf16_layer.c``, for CPUs with AMX-BF16 and
-AVX512-BF16: :func:`amx_bf16_layer` (a bf16 hidden layer, matmul and activation
-fused), :func:`amx_bf16_head` (the output head's fp32 sums) and :func:`soft_clamp`
-(the log-variance clamp in one pass), which bf16 planning runs
-(:class:`~mbexplore.models.ensemble.FoldedBiasEnsemble`).
+AVX512-BF16: :func:`amx_bf16_forward` (the whole bf16 forward in one call: each hidden
+layer's matmul and activation fused, the output head's fp32 sums), which bf16
+planning runs (:class:`~mbexplore.models.ensemble.FoldedBiasEnsemble`), its parts one
+layer at a time (:func:`amx_bf16_layer`, :func:`amx_bf16_head`), :func:`soft_clamp`
+(the log-variance clamp in one pass), and the two data passes of a dealt model step
+around the forward (:func:`gather_model_input`, :func:`sample_next_obs`; used by
+``DynamicsModel.step``).
 It is compiled with the system C compiler (``$CC``, else ``cc``) into
 ``$MBEXPLORE_CACHE_DIR`` (default ``~/.cache/mbexplore``) the first time a process
 asks for it, and loaded with ctypes. Where any part is missing (another CPU or OS,
