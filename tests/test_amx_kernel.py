@@ -440,6 +440,7 @@ def test_gather_model_input_equals_the_torch_path_bit_for_bit():
     (5, 700, "random_model"),   # groups of 140
     (3, 701, "random_model"),   # elites out of order, and padding slots
     (5, 703, "fixed_model"),
+    (5, 2003, "random_model"),  # 12,018 values: the sampling pass on both threads
 ])
 def test_dealt_step_in_the_kernel_matches_the_torch_ops_on_the_same_forward(monkeypatch, num_elites, particles,
                                                                            propagation):
@@ -486,7 +487,7 @@ def test_forward_in_one_call_equals_the_layers_one_by_one(rows, in_width, hidden
     for n in widths:
         packed.append(kernels.pack_weight((torch.randn(members, k, n, generator=gen) * k ** -0.5).bfloat16()))
         k = n
-    ones = [n - 5 for n in hidden]
+    ones = [n - 24 for n in hidden]  # as the planner's 200 units in 224: columns past 192 or 208 are padding
     h = x
     for weights, n, one in zip(packed[:-1], hidden, ones):
         h = kernels.amx_bf16_layer(h, weights, n, "silu", one)
@@ -505,6 +506,7 @@ def test_forward_in_one_call_equals_the_layers_one_by_one(rows, in_width, hidden
         h = kernels.amx_bf16_layer(h, weights, n, "silu", one)
     want_trimmed = kernels.amx_bf16_head(h, trimmed[-1], widths[-1], out_size)
     got_trimmed = kernels.amx_bf16_forward(x, trimmed, widths, ones, "silu", out_size, computed_widths=computed)
+    assert any(c < n for c, n in zip(computed, hidden))  # something left uncomputed
     assert torch.equal(got_trimmed[0], want_trimmed[0]) and torch.equal(got_trimmed[1], want_trimmed[1])
     threads = torch.get_num_threads()
     try:
@@ -513,6 +515,50 @@ def test_forward_in_one_call_equals_the_layers_one_by_one(rows, in_width, hidden
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(one_thread[0], mean) and torch.equal(one_thread[1], logvar)
+
+
+@needs_kernel
+def test_forward_zeroes_columns_another_layer_wrote_where_this_one_computes_fewer():
+    """Layers 0 and 2 share a strip buffer: with layer 2 computing fewer columns than layer 0,
+    layer 0's values must not stand in layer 2's uncomputed (zero-weight) columns."""
+    gen = torch.Generator().manual_seed(11)
+    members, rows, widths, ones = 3, 70, [224, 224, 224, 16], [219, 219, 200]
+    computed = [224, 224, 208]
+    x = torch.randn(members, rows, 8, generator=gen).bfloat16()
+    packed, k = [], 8
+    for i, n in enumerate(widths):
+        w = (torch.randn(members, k, n, generator=gen) * k ** -0.5)
+        if i == 2:
+            w[:, :, 208:] = 0  # layer 2's padding columns
+        packed.append(kernels.pack_weight(w.bfloat16()))
+        k = n
+    h = x
+    for weights, n, one in zip(packed[:-1], widths[:-1], ones):
+        h = kernels.amx_bf16_layer(h, weights, n, "silu", one)
+    want = kernels.amx_bf16_head(h, packed[-1], 16, 4)
+    got = kernels.amx_bf16_forward(x, packed, widths, ones, "silu", 4, computed_widths=computed)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+
+
+@needs_kernel
+def test_dealing_passes_refuse_assignments_that_are_no_dealing():
+    raw, mean, std = torch.zeros(6, 3), torch.zeros(3), torch.ones(3)
+    with pytest.raises(ValueError, match="slots in"):
+        kernels.gather_model_input(raw, mean, std, torch.tensor([0, 1, 2, 3, 4, -1]), 8)
+    with pytest.raises(ValueError, match="slots in"):
+        kernels.gather_model_input(raw, mean, std, torch.tensor([0, 1, 2, 3, 4, 6]), 8)
+    with pytest.raises(ValueError, match="6 particles"):
+        kernels.gather_model_input(raw, mean, std, torch.tensor([0, 1, 2]), 8)
+    rows, lo, hi, delta = torch.zeros(6, 4), torch.zeros(4), torch.ones(4), torch.ones(4, dtype=torch.bool)
+    with pytest.raises(ValueError, match="exactly one"):  # particle 1 twice, particle 5 never
+        kernels.sample_next_obs(rows, rows, torch.tensor([0, 1, 1, 2, 3, 4]), rows, rows, delta, lo, hi)
+    with pytest.raises(ValueError, match="exactly one"):
+        kernels.sample_next_obs(rows, rows, torch.tensor([0, 1, 2, 3, 4, 7]), rows, rows, delta, lo, hi)
+    with pytest.raises(ValueError, match="O = 4 values"):
+        kernels.sample_next_obs(rows, rows, torch.arange(6), rows, rows, delta, lo[:1], hi)
+    padded = torch.cat([rows, torch.zeros(2, 4)])  # 8 slots for 6 particles, slots 6 and 7 padding
+    got = kernels.sample_next_obs(padded, padded, torch.tensor([7, 0, 1, 2, 6, 3, 4, 5]), rows, rows, delta, lo, hi)
+    assert got.shape == (6, 4) and torch.isfinite(got).all()
 
 
 @needs_kernel

@@ -320,7 +320,7 @@ class DynamicsModel(nn.Module):
             mean, logvar = mean_all[member, group], self._planning_logvar(raw_logvar_all[member, group])
             if with_disagreement:
                 disagreement = self.disagreement_of(mean_all).repeat_interleave(repeats)
-        elif self._kernel_deals():
+        elif self._kernel_deals() and obs.dtype == action.dtype == torch.float32:
             return self._kernel_dealt_step(obs, action, assignment, generator), None
         else:
             x = self.model_input(obs, action)
@@ -341,7 +341,8 @@ class DynamicsModel(nn.Module):
         return self.to_next_obs(obs, prediction), disagreement
 
     def _kernel_deals(self) -> bool:
-        """Whether a dealt model step runs end to end natively (:meth:`_kernel_dealt_step`)."""
+        """Whether a dealt model step runs end to end natively (:meth:`_kernel_dealt_step`); ``step``
+        also wants fp32 states and actions for it (others take the torch branch)."""
         ensemble = self._planning_ensemble
         return getattr(ensemble, "uses_amx_kernel", False) and kernels.sample_step_supports(self.obs_dim)
 

@@ -151,7 +151,7 @@ def _try_load() -> KernelStatus:
                                         ptr, ptr, i64, i64]
     library.mbx_amx_forward.restype = ctypes.c_int
     library.mbx_gather_input.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, i64, ctypes.c_int]
-    library.mbx_gather_input.restype = None
+    library.mbx_gather_input.restype = ctypes.c_int
     library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_sample_step.restype = ctypes.c_int
     _library = library
@@ -329,17 +329,23 @@ def gather_model_input(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
     rows, in_size = raw.shape
     if raw.dtype != torch.float32 or raw.device.type != "cpu" or not in_size <= width:
         raise ValueError(f"raw must be fp32 CPU (N, I) with I <= {width} (got {tuple(raw.shape)}, {raw.dtype})")
-    if assignment.dtype != torch.int64 or assignment.dim() != 1:
-        raise ValueError("assignment must be a 1-d int64 tensor")
+    if assignment.dtype != torch.int64 or assignment.dim() != 1 or assignment.device.type != "cpu":
+        raise ValueError("assignment must be a 1-d int64 CPU tensor")
+    if assignment.numel() < rows:
+        raise ValueError(f"assignment has {assignment.numel()} slots for {rows} particles")
     raw = raw.contiguous()
+    if mean.device.type != "cpu" or std.device.type != "cpu":
+        raise ValueError("mean and std must be CPU tensors")
     mean = mean.detach().reshape(-1).float().contiguous()
     std = std.detach().reshape(-1).float().contiguous()
     if mean.numel() != in_size or std.numel() != in_size:
         raise ValueError(f"mean and std must have {in_size} values")
     assignment = assignment.contiguous()
     out = torch.empty(assignment.numel(), width, dtype=torch.bfloat16)
-    _library.mbx_gather_input(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),
-                              mean.data_ptr(), std.data_ptr(), out.data_ptr(), width, torch.get_num_threads())
+    code = _library.mbx_gather_input(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),
+                                     mean.data_ptr(), std.data_ptr(), out.data_ptr(), width, torch.get_num_threads())
+    if code == -3:
+        raise ValueError(f"assignment values must be slots in [0, {assignment.numel()})")
     return out
 
 
@@ -364,6 +370,10 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
             or assignment.shape != (padded,) or assignment.dtype != torch.int64 or delta_mask.shape != (out_size,)):
         raise ValueError(f"shapes must be (P, O) for mean and raw_logvar, (N, O) for noise and obs, (P,) int64 for "
                          f"assignment and (O,) for delta_mask (got P={padded}, O={out_size}, N={rows})")
+    if padded < rows or assignment.device.type != "cpu" or delta_mask.device.type != "cpu":
+        raise ValueError(f"assignment and delta_mask must be CPU tensors, with P >= N slots (got P={padded}, N={rows})")
+    if low.numel() != out_size or high.numel() != out_size:
+        raise ValueError(f"low and high must have O = {out_size} values")
     if padded * out_size >= 2**31:
         raise ValueError("sample_next_obs indexes with 32 bits: P x O must be < 2^31")
     mean, raw_logvar, noise, obs, assignment = (t.contiguous() for t in (mean, raw_logvar, noise, obs, assignment))
@@ -376,6 +386,8 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
                                     high.data_ptr(), out.data_ptr(), torch.get_num_threads())
     if code == -2:
         raise ValueError(f"sample_next_obs needs lcm(O, 16) <= 4096 (O = {out_size})")
+    if code == -3:
+        raise ValueError(f"assignment must deal each of the {rows} particles to exactly one of the {padded} rows")
     _check(code, "sample_next_obs could not allocate its table of rows")
     return out
 

@@ -58,7 +58,8 @@ typedef struct {
  * rounded to bf16 it differs from the correctly rounded SiLU in ~0.3% of values, by one unit in the
  * last place. n by the 1.5 * 2^23 rounding trick (add, subtract), not a rounding instruction. Only
  * t >= -126 is clamped (x large and positive: 2^t would be subnormal; sigmoid is 1 there); for
- * x large and negative, 2^t overflows to +inf in the scalef and x / inf = -0, as it should. */
+ * x large and negative, 2^t overflows to +inf in the scalef and x / inf = -0, as it should (below
+ * -2.4e38, where t itself is +inf, the result is NaN; torch's is -0: no planner value comes near). */
 static inline __m512 silu16(__m512 x) {
     const __m512 round_magic = _mm512_set1_ps(12582912.0f); /* 1.5 * 2^23 */
     __m512 t = _mm512_max_ps(_mm512_mul_ps(x, _mm512_set1_ps(-1.44269504088896341f)), _mm512_set1_ps(-126.0f));
@@ -163,13 +164,19 @@ void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t 
  * out[j] = bf16((raw[p] - mean) / std) with p = assignment[j], then 1.0 in columns [in_size, k)
  * (the folded bias's ones column; the columns after it meet zero weights). A padding slot
  * (p >= n) gets zeros before its ones, as the torch path's zero rows. raw: (n, in_size), out:
- * (padded, k) contiguous, in_size <= k.
+ * (padded, k) contiguous, in_size <= k. Returns -3 if an assignment value is outside [0, padded).
  */
-void mbx_gather_input(const float *raw, int64_t n, int64_t in_size, const int64_t *assignment, int64_t padded,
-                      const float *mean, const float *std, uint16_t *out, int64_t k, int threads) {
+int mbx_gather_input(const float *raw, int64_t n, int64_t in_size, const int64_t *assignment, int64_t padded,
+                     const float *mean, const float *std, uint16_t *out, int64_t k, int threads) {
+    int bad = 0;
 #pragma omp parallel for num_threads(padded * k >= 16384 ? threads : 1) schedule(static)
     for (int64_t j = 0; j < padded; j++) {
-        const int64_t p = assignment[j];
+        int64_t p = assignment[j];
+        if (p < 0 || p >= padded) { /* not a slot of the dealing: refused, the row written as padding */
+#pragma omp atomic write
+            bad = 1;
+            p = n;
+        }
         uint16_t *row = out + j * k;
         for (int64_t c0 = 0; c0 < k; c0 += 16) {
             const int64_t width = k - c0 < 16 ? k - c0 : 16;
@@ -187,6 +194,7 @@ void mbx_gather_input(const float *raw, int64_t n, int64_t in_size, const int64_
             _mm256_mask_storeu_epi16(row + c0, (__mmask16)((1u << width) - 1u), b);
         }
     }
+    return bad ? -3 : 0; /* -3: an assignment value outside [0, padded) */
 }
 
 /*
@@ -198,7 +206,8 @@ void mbx_gather_input(const float *raw, int64_t n, int64_t in_size, const int64_
  * (padded, out_size) grouped rows; noise, obs, next: (n, out_size) particles, contiguous.
  * The values are taken 16 at a time in the particles' flat order, the grouped rows' values
  * gathered (the planner's 4-value rows would fill a quarter of a vector each). Needs
- * lcm(out_size, 16) <= 4096 and padded * out_size < 2^31. Returns -1 when out of memory.
+ * lcm(out_size, 16) <= 4096 and padded * out_size < 2^31. Returns -1 when out of memory, -3 when the
+ * assignment is not a dealing (a value outside [0, padded), or a particle given no row or two).
  */
 int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const int64_t *assignment,
                     int64_t padded, int64_t n, const float *noise, const float *obs, const uint8_t *delta_mask,
@@ -210,8 +219,21 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
     if (period > 4096) return -2;
     int32_t *slot = (int32_t *)malloc((size_t)n * sizeof(int32_t));
     if (!slot) return -1;
-    for (int64_t j = 0; j < padded; j++)
-        if (assignment[j] < n) slot[assignment[j]] = (int32_t)j;
+    /* The dealing must give every particle exactly one row: values in [0, padded), each particle's once. */
+    int64_t dealt = 0;
+    for (int64_t p = 0; p < n; p++) slot[p] = -1;
+    for (int64_t j = 0; j < padded; j++) {
+        const int64_t p = assignment[j];
+        if (p < 0 || p >= padded || (p < n && slot[p] >= 0)) {
+            free(slot);
+            return -3;
+        }
+        if (p < n) slot[p] = (int32_t)j, dealt++;
+    }
+    if (dealt != n) {
+        free(slot);
+        return -3;
+    }
     int32_t particle_of[4096] __attribute__((aligned(64))), column_of[4096] __attribute__((aligned(64)));
     float lo_rep[4096] __attribute__((aligned(64))), hi_rep[4096] __attribute__((aligned(64)));
     uint16_t delta_of[256]; /* one mask per 16-value phase */
@@ -536,6 +558,9 @@ int mbx_amx_forward(const uint16_t *x, int64_t x_batch_stride, int64_t batch, in
         uint16_t *tail = NULL;
         uint16_t *buffers = (uint16_t *)aligned_alloc(64, (size_t)2 * 32 * widest * 2);
         int configured = -1; /* the k_last the tiles are configured for */
+        /* Each strip buffer's layout (row length, columns computed) since its columns past
+         * `computed` were last zero; -1: the buffer is all zeros, as allocated. */
+        int64_t layout_n[2] = {-1, -1}, layout_c[2] = {-1, -1};
         if (buffers) memset(buffers, 0, (size_t)2 * 32 * widest * 2); /* columns past `computed` stay 0 */
         if (!buffers) {
 #pragma omp atomic write
@@ -561,7 +586,16 @@ int mbx_amx_forward(const uint16_t *x, int64_t x_batch_stride, int64_t batch, in
                 }
                 const uint16_t *w = packed[l] + b * ((k[l] + 31) / 32) * (n[l] / 16) * 512;
                 if (l < layers) {
-                    uint16_t *o = buffers + (l % 2) * 32 * widest;
+                    const int which = (int)(l % 2);
+                    uint16_t *o = buffers + which * 32 * widest;
+                    if (computed[l] < n[l] && (layout_n[which] != n[l] || layout_c[which] != computed[l])) {
+                        /* another layer left its values where this one's uncomputed columns are read */
+                        if (layout_n[which] >= 0)
+                            for (int r = 0; r < 32; r++) memset(o + r * n[l] + computed[l], 0, (size_t)(n[l] - computed[l]) * 2);
+                        layout_n[which] = n[l], layout_c[which] = computed[l];
+                    } else if (computed[l] == n[l]) {
+                        layout_n[which] = n[l], layout_c[which] = -1; /* every column written: none known zero */
+                    }
                     strip_layer(a, k[l], w, n[l], computed[l], valid, act, ones[l], o, n[l], NULL, NULL, 0, &pipe);
                     finish_pending(&pipe); /* the next layer reads every row of this one */
                     a = o;
