@@ -456,13 +456,13 @@ def test_dealt_step_in_the_kernel_matches_the_torch_ops_on_the_same_forward(monk
     model.elites = torch.tensor([4, 0, 2]) if num_elites == 3 else model.elites
     model.normalizer.fit(torch.randn(500, obs_dim + action_dim, generator=gen) * 3 + 1)
     model.set_planning_dtype(torch.bfloat16)
-    assert model._kernel_deals()
+    assert model._kernel_deals(torch.zeros(1, obs_dim), torch.zeros(1, action_dim))
     obs = torch.randn(particles, obs_dim, generator=gen)
     action = torch.rand(particles, action_dim, generator=gen) * 2 - 1
     fixed = model.draw_assignment(particles, gen) if propagation == "fixed_model" else None
     with torch.inference_mode():
         native, _ = model.step(obs, action, torch.Generator().manual_seed(3), assignment=fixed)
-        monkeypatch.setattr(DynamicsModel, "_kernel_deals", lambda self: False)
+        monkeypatch.setattr(DynamicsModel, "_kernel_deals", lambda self, obs, action: False)
         via_torch, _ = model.step(obs, action, torch.Generator().manual_seed(3), assignment=fixed)
     assert native.shape == (particles, obs_dim) and torch.isfinite(native).all()
     torch.testing.assert_close(native, via_torch, rtol=1e-6, atol=1e-6)

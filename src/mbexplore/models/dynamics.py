@@ -320,7 +320,7 @@ class DynamicsModel(nn.Module):
             mean, logvar = mean_all[member, group], self._planning_logvar(raw_logvar_all[member, group])
             if with_disagreement:
                 disagreement = self.disagreement_of(mean_all).repeat_interleave(repeats)
-        elif self._kernel_deals() and obs.dtype == action.dtype == torch.float32:
+        elif self._kernel_deals(obs, action):
             return self._kernel_dealt_step(obs, action, assignment, generator), None
         else:
             x = self.model_input(obs, action)
@@ -340,11 +340,12 @@ class DynamicsModel(nn.Module):
         prediction = mean + torch.exp(0.5 * logvar) * noise
         return self.to_next_obs(obs, prediction), disagreement
 
-    def _kernel_deals(self) -> bool:
-        """Whether a dealt model step runs end to end natively (:meth:`_kernel_dealt_step`); ``step``
-        also wants fp32 states and actions for it (others take the torch branch)."""
+    def _kernel_deals(self, obs: torch.Tensor, action: torch.Tensor) -> bool:
+        """Whether a dealt model step of these fp32 states and actions runs end to end natively
+        (:meth:`_kernel_dealt_step`); other dtypes take the torch branch."""
         ensemble = self._planning_ensemble
-        return getattr(ensemble, "uses_amx_kernel", False) and kernels.sample_step_supports(self.obs_dim)
+        return (getattr(ensemble, "uses_amx_kernel", False) and kernels.sample_step_supports(self.obs_dim)
+                and obs.dtype == action.dtype == torch.float32)
 
     def _kernel_dealt_step(
         self, obs: torch.Tensor, action: torch.Tensor, assignment: torch.Tensor, generator: torch.Generator
@@ -360,10 +361,10 @@ class DynamicsModel(nn.Module):
         h = kernels.gather_model_input(self.raw_input(obs, action), self.normalizer.mean, self.normalizer.std,
                                        assignment, ensemble.input_width)
         mean, raw_logvar = ensemble.kernel_forward_padded(h.view(self.num_elites, padded // self.num_elites, -1),
-                                                          self._elite_members(), workspace=self._planning_workspace)
+                                                          self._elite_members())
         noise = torch.randn((n, self.obs_dim), generator=generator, dtype=torch.float32)
         return kernels.sample_next_obs(mean.view(padded, self.obs_dim), raw_logvar.view(padded, self.obs_dim), assignment,
-                                       noise, obs.float(), self.delta_mask, ensemble._min_logvar32, ensemble._max_logvar32)
+                                       noise, obs, self.delta_mask, *ensemble.kernel_logvar_bounds)
 
     def disagreement_of(self, member_means: torch.Tensor) -> torch.Tensor:
         """Eq. 3.1: unbiased variance across members of the predicted means, averaged over dims.

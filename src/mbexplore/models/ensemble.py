@@ -457,6 +457,11 @@ class FoldedBiasEnsemble:
             self._packed_head = kernels.pack_weight(F.pad(head, (0, self._head_width - head.shape[-1])))
             self._min_logvar32 = ensemble.min_logvar.detach().float().clone()  # a snapshot, as the bf16 copy's
             self._max_logvar32 = ensemble.max_logvar.detach().float().clone()
+            # Of a hidden layer's columns (224 for 200 units) only those up to its ones column, rounded
+            # up to a tile of 16 (208), are computed: the rest have zero weights, padding for the next
+            # layer's k.
+            self._kernel_widths = [w.shape[-1] for w in self.weights[:-1]] + [self._head_width]
+            self._kernel_computed = [-(-(ones + 1) // 16) * 16 for ones in self.ones_columns]
 
     @property
     def widest_layer(self) -> int:
@@ -530,7 +535,7 @@ class FoldedBiasEnsemble:
             h = F.pad(x[0].to(self.dtype), (0, padding), value=1.0).unsqueeze(0).expand(x.shape[0], -1, -1)
         else:
             h = F.pad(x.to(self.dtype), (0, padding), value=1.0)
-        return self.kernel_forward_padded(h, members, workspace, outputs)
+        return self.kernel_forward_padded(h, members, outputs)
 
     @property
     def input_width(self) -> int:
@@ -538,23 +543,24 @@ class FoldedBiasEnsemble:
         return self.weights[0].shape[1]
 
     def kernel_forward_padded(
-        self, h: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None,
+        self, h: torch.Tensor, members: torch.Tensor | None = None,
         outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The AMX kernel's forward from a first-layer input already in bf16 with its ones
         column: h (B', N, :attr:`input_width`) -> mean, raw log-variance (B', N, out) in fp32
-        (as :func:`mbexplore.models.kernels.gather_model_input` makes it)."""
+        (as :func:`mbexplore.models.kernels.gather_model_input` makes it). One native call for
+        all layers, depth first: its activations never reach memory, so it needs no workspace."""
         packed = [*self._packed, self._packed_head]
         if members is not None:
             packed = [p[members] for p in packed]
-        # One native call for all layers, depth first (its activations never reach memory, so
-        # the workspace's buffers are not needed). Of a hidden layer's columns (224 for 200 units)
-        # only those up to its ones column, rounded up to a tile of 16 (208), are computed: the
-        # rest have zero weights, padding for the next layer's k.
-        widths = [w.shape[-1] for w in self.weights[:-1]] + [self._head_width]
-        computed = [-(-(ones + 1) // 16) * 16 for ones in self.ones_columns]
-        return kernels.amx_bf16_forward(h, packed, widths, list(self.ones_columns), self._kernel_activation,
-                                        self.out_size, out=outputs, computed_widths=computed)
+        return kernels.amx_bf16_forward(h, packed, self._kernel_widths, list(self.ones_columns),
+                                        self._kernel_activation, self.out_size, out=outputs,
+                                        computed_widths=self._kernel_computed)
+
+    @property
+    def kernel_logvar_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The log-variance's soft-clamp bounds in fp32, as the AMX path clamps with them."""
+        return self._min_logvar32, self._max_logvar32
 
     def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
         """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`: with torch's kernels in ``dtype``

@@ -40,6 +40,7 @@ elementwise ops do); the fused multiply-adds the kernel wants are written as suc
 
 REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")
 ACTIVATION_CODES = {"none": 0, "silu": 1, "relu": 2}
+MAX_COLUMN_PERIOD = 4096  # MAX_PERIOD in the C source: its per-column tables' length
 
 
 @dataclass(frozen=True)
@@ -385,7 +386,7 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
                                     rows, noise.data_ptr(), obs.data_ptr(), mask.data_ptr(), low.data_ptr(),
                                     high.data_ptr(), out.data_ptr(), torch.get_num_threads())
     if code == -2:
-        raise ValueError(f"sample_next_obs needs lcm(O, 16) <= 4096 (O = {out_size})")
+        raise ValueError(f"sample_next_obs needs lcm(O, 16) <= {MAX_COLUMN_PERIOD} (O = {out_size})")
     if code == -3:
         raise ValueError(f"assignment must deal each of the {rows} particles to exactly one of the {padded} rows")
     _check(code, "sample_next_obs could not allocate its table of rows")
@@ -393,8 +394,9 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
 
 
 def sample_step_supports(out_size: int) -> bool:
-    """Whether :func:`sample_next_obs` takes rows of ``out_size`` values (lcm with 16 at most 4096)."""
-    return 0 < out_size and math.lcm(out_size, 16) <= 4096
+    """Whether :func:`sample_next_obs` takes rows of ``out_size`` values (lcm with 16 at most
+    :data:`MAX_COLUMN_PERIOD`)."""
+    return 0 < out_size and math.lcm(out_size, 16) <= MAX_COLUMN_PERIOD
 
 
 def _check_layer_inputs(x: torch.Tensor, packed: torch.Tensor, n: int) -> None:

@@ -40,7 +40,6 @@
 
 enum { ACT_NONE = 0, ACT_SILU = 1, ACT_RELU = 2 };
 
-
 /* Linux grants the AMX tile state per process on request; 0 on success. */
 int mbx_request_amx(void) { return (int)syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA); }
 
@@ -118,6 +117,22 @@ static inline __m512 soft_clamp16(__m512 raw, __m512 lo, __m512 hi) {
     return _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask(raw, raw, _CMP_UNORD_Q), raw);
 }
 
+/* Values taken 16 at a time from rows of `cols` meet the same columns again every lcm(cols, 16)
+ * values (a multiple of 16): per-column tables repeated over that period give each vector its
+ * columns as one aligned slice. The period, or -1 when it exceeds the tables' MAX_PERIOD. */
+enum { MAX_PERIOD = 4096 };
+static int64_t column_period(int64_t cols) {
+    int64_t period = 16;
+    while (period % cols) period += 16;
+    return period <= MAX_PERIOD ? period : -1;
+}
+
+/* The clamp's bounds repeated over `period` values. */
+static void repeat_bounds(const float *lo, const float *hi, int64_t cols, int64_t period, float *lo_rep,
+                          float *hi_rep) {
+    for (int64_t i = 0; i < period; i++) lo_rep[i] = lo[i % cols], hi_rep[i] = hi[i % cols];
+}
+
 /*
  * out[r, c] = the soft clamp of raw[r * raw_stride + c] between lo[c] and hi[c], r < rows, c < cols;
  * out (rows, cols) contiguous fp32. Threads only for arrays big enough to pay for them.
@@ -127,13 +142,11 @@ void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t 
     const int64_t total = rows * cols;
     if (total <= 0) return;
     /* Contiguous rows are one flat array: 16 values per vector whatever the row length (a row at a
-     * time, the planner's 4-value rows filled a quarter of each vector). The bounds then repeat with
-     * period lcm(cols, 16), a multiple of 16, so each vector's bounds are one aligned slice. */
-    int64_t period = 16;
-    while (period % cols) period += 16;
-    if ((raw_stride == cols || rows == 1) && period <= 4096) {
-        float lo_rep[4096] __attribute__((aligned(64))), hi_rep[4096] __attribute__((aligned(64)));
-        for (int64_t i = 0; i < period; i++) lo_rep[i] = lo[i % cols], hi_rep[i] = hi[i % cols];
+     * time, the planner's 4-value rows filled a quarter of each vector). */
+    const int64_t period = column_period(cols);
+    if ((raw_stride == cols || rows == 1) && period > 0) {
+        float lo_rep[MAX_PERIOD] __attribute__((aligned(64))), hi_rep[MAX_PERIOD] __attribute__((aligned(64)));
+        repeat_bounds(lo, hi, cols, period, lo_rep, hi_rep);
         const int64_t vectors = (total + 15) / 16;
 #pragma omp parallel for num_threads(total >= 65536 ? threads : 1) schedule(static)
         for (int64_t v = 0; v < vectors; v++) {
@@ -214,9 +227,8 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
                     const float *lo, const float *hi, float *next, int threads) {
     const int64_t total = n * out_size;
     if (total <= 0) return 0;
-    int64_t period = 16;
-    while (period % out_size) period += 16;
-    if (period > 4096) return -2;
+    const int64_t period = column_period(out_size);
+    if (period < 0) return -2;
     int32_t *slot = (int32_t *)malloc((size_t)n * sizeof(int32_t));
     if (!slot) return -1;
     /* The dealing must give every particle exactly one row: values in [0, padded), each particle's once. */
@@ -234,13 +246,11 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
         free(slot);
         return -3;
     }
-    int32_t particle_of[4096] __attribute__((aligned(64))), column_of[4096] __attribute__((aligned(64)));
-    float lo_rep[4096] __attribute__((aligned(64))), hi_rep[4096] __attribute__((aligned(64)));
-    uint16_t delta_of[256]; /* one mask per 16-value phase */
-    for (int64_t i = 0; i < period; i++) {
-        particle_of[i] = (int32_t)(i / out_size), column_of[i] = (int32_t)(i % out_size);
-        lo_rep[i] = lo[i % out_size], hi_rep[i] = hi[i % out_size];
-    }
+    int32_t particle_of[MAX_PERIOD] __attribute__((aligned(64))), column_of[MAX_PERIOD] __attribute__((aligned(64)));
+    float lo_rep[MAX_PERIOD] __attribute__((aligned(64))), hi_rep[MAX_PERIOD] __attribute__((aligned(64)));
+    uint16_t delta_of[MAX_PERIOD / 16]; /* one mask per 16-value phase */
+    repeat_bounds(lo, hi, out_size, period, lo_rep, hi_rep);
+    for (int64_t i = 0; i < period; i++) particle_of[i] = (int32_t)(i / out_size), column_of[i] = (int32_t)(i % out_size);
     for (int64_t ph = 0; ph < period / 16; ph++) {
         uint16_t m = 0;
         for (int i = 0; i < 16; i++) m |= (uint16_t)((delta_mask[(16 * ph + i) % out_size] ? 1u : 0u) << i);
@@ -482,15 +492,14 @@ static void strip_layer(const uint16_t *a, int64_t k, const uint16_t *w, int64_t
 
 /* Member b's strip starting at row0 of x: the rows themselves, or (a last strip shorter than 32)
  * a zero-padded copy in *tail (allocated on first need; NULL when out of memory). */
-static const uint16_t *strip_input(const uint16_t *x, int64_t x_batch_stride, int64_t rows, int64_t k, int64_t b,
-                                   int64_t row0, int valid, uint16_t **tail) {
+static const uint16_t *strip_input(const uint16_t *x, int64_t x_batch_stride, int64_t k, int64_t b, int64_t row0,
+                                   int valid, uint16_t **tail) {
     const uint16_t *a = x + b * x_batch_stride + row0 * k;
     if (valid == 32) return a;
     if (!*tail) *tail = (uint16_t *)malloc((size_t)32 * k * 2);
     if (!*tail) return NULL;
     memset(*tail, 0, (size_t)32 * k * 2);
     memcpy(*tail, a, (size_t)valid * k * 2);
-    (void)rows;
     return *tail;
 }
 
@@ -515,7 +524,7 @@ int mbx_amx_layer(const uint16_t *x, int64_t x_batch_stride, int64_t batch, int6
         for (int64_t item = 0; item < items; item++) {
             const int64_t b = item / strips, row0 = (item % strips) * 32;
             const int valid = (int)(rows - row0 < 32 ? rows - row0 : 32);
-            const uint16_t *a = strip_input(x, x_batch_stride, rows, k, b, row0, valid, &tail);
+            const uint16_t *a = strip_input(x, x_batch_stride, k, b, row0, valid, &tail);
             if (!a) {
 #pragma omp atomic write
                 failed = 1;
@@ -571,7 +580,7 @@ int mbx_amx_forward(const uint16_t *x, int64_t x_batch_stride, int64_t batch, in
             if (!buffers) continue;
             const int64_t b = item / strips, row0 = (item % strips) * 32;
             const int valid = (int)(rows - row0 < 32 ? rows - row0 : 32);
-            const uint16_t *a = strip_input(x, x_batch_stride, rows, k[0], b, row0, valid, &tail);
+            const uint16_t *a = strip_input(x, x_batch_stride, k[0], b, row0, valid, &tail);
             if (!a) {
 #pragma omp atomic write
                 failed = 1;
