@@ -219,10 +219,10 @@ def count_model_evaluations(case: PlanningCase) -> int:
     like any other.
     """
     ensemble = case.mpc.sampler.model._planning_ensemble
-    # Every forward of torch's layers goes through forward_unclamped(); every forward of the AMX
-    # kernel through kernel_forward_padded() (the native dealt step calls it directly). The
+    # Every forward of torch's layers goes through forward_unclamped(); every native forward (AMX
+    # bf16, AVX-512 fp32) through kernel_forward_padded() (the native dealt step calls it directly). The
     # instance attribute shadows the method for this one call.
-    name = "kernel_forward_padded" if getattr(ensemble, "uses_amx_kernel", False) else "forward_unclamped"
+    name = "kernel_forward_padded" if getattr(ensemble, "native_forward", False) else "forward_unclamped"
     inner = getattr(ensemble, name)
     count = 0
 

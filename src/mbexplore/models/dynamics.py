@@ -26,7 +26,14 @@ import torch
 from torch import nn
 
 from mbexplore.models import kernels
-from mbexplore.models.ensemble import EnsembleLinear, FoldedBiasEnsemble, ForwardWorkspace, GaussianEnsemble
+from mbexplore.models.ensemble import (
+    EnsembleLinear,
+    FoldedBiasEnsemble,
+    ForwardWorkspace,
+    GaussianEnsemble,
+    NativeFp32Ensemble,
+    _warn_kernel_fallback,
+)
 from mbexplore.models.normalizer import Normalizer
 from mbexplore.tasks.base import ObsTransform
 
@@ -87,7 +94,7 @@ class DynamicsModel(nn.Module):
         # copy is not a submodule, so it is neither trained nor checkpointed.
         self.planning_dtype = torch.float32
         self.planning_kernel = "auto"
-        self._planning_copy: list[FoldedBiasEnsemble] = []
+        self._planning_copy: list[FoldedBiasEnsemble | NativeFp32Ensemble] = []
         self._planning_workspace = ForwardWorkspace()
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
         self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
@@ -116,6 +123,13 @@ class DynamicsModel(nn.Module):
         if self.planning_dtype != torch.float32:
             with torch.no_grad():
                 self._planning_copy.append(FoldedBiasEnsemble(self.ensemble, self.planning_dtype, self.planning_kernel))
+        elif self.planning_kernel == "auto" and self.ensemble.head.weight.device.type == "cpu":
+            # fp32 on a CPU: the native AVX-512 forward where it builds (NativeFp32Ensemble)
+            if NativeFp32Ensemble.supports(self.ensemble):
+                self._planning_copy.append(NativeFp32Ensemble(self.ensemble))
+            elif self.ensemble.head.weight.dtype == torch.float32:
+                _warn_kernel_fallback(kernels.native_status(), "AVX-512, but the native fp32 forward",
+                                      "1.2-1.4x")
 
     def _apply(self, fn, recurse: bool = True):
         # .to(device), .cuda(), .double(), ... move or cast the ensemble; the planning
@@ -125,8 +139,8 @@ class DynamicsModel(nn.Module):
         return result
 
     @property
-    def _planning_ensemble(self) -> GaussianEnsemble | FoldedBiasEnsemble:
-        """What planning runs: the reduced-precision copy, or the fp32 ensemble itself."""
+    def _planning_ensemble(self) -> GaussianEnsemble | FoldedBiasEnsemble | NativeFp32Ensemble:
+        """What planning runs: the reduced-precision copy, the native fp32 copy, or the fp32 ensemble itself."""
         return self._planning_copy[0] if self._planning_copy else self.ensemble
 
     def _plan_forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,7 +151,7 @@ class DynamicsModel(nn.Module):
     def _plan_forward_unclamped(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """All members on ``x`` (B, N, in) in ``planning_dtype``: mean in fp32, the raw
         log-variance unclamped (see :meth:`_planning_logvar`), in ``planning_dtype`` (fp32 from
-        the AMX kernel, whose head never rounds to bf16)."""
+        a native forward: the AMX kernel's head never rounds to bf16)."""
         mean, raw_logvar = self._planning_ensemble.forward_unclamped(x, workspace=self._planning_workspace)
         return mean.float(), raw_logvar
 
@@ -197,12 +211,12 @@ class DynamicsModel(nn.Module):
     def _plan_all_members(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member on every input in the planning precision, in row chunks on CPUs:
         (N, O), (N, A) -> mean (B, N, O) in fp32 and the unclamped log-variance (B, N, O)
-        in ``planning_dtype`` or, from the AMX kernel, fp32 (the planner clamps only the rows it
+        in ``planning_dtype`` or, from a native forward, fp32 (the planner clamps only the rows it
         samples from)."""
         x = self.model_input(obs, action)
         chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
         ensemble = self._planning_ensemble
-        if getattr(ensemble, "uses_amx_kernel", False):
+        if getattr(ensemble, "native_forward", False):
             # The kernel writes each chunk's outputs into its rows of one array: no concatenation.
             shape = (self.ensemble_size, x.shape[0], self.obs_dim)
             mean, raw_logvar = torch.empty(shape, dtype=torch.float32), torch.empty(shape, dtype=torch.float32)
@@ -344,22 +358,21 @@ class DynamicsModel(nn.Module):
         """Whether a dealt model step of these fp32 states and actions runs end to end natively
         (:meth:`_kernel_dealt_step`); other dtypes take the torch branch."""
         ensemble = self._planning_ensemble
-        return (getattr(ensemble, "uses_amx_kernel", False) and kernels.sample_step_supports(self.obs_dim)
+        return (getattr(ensemble, "native_forward", False) and kernels.sample_step_supports(self.obs_dim)
                 and obs.dtype == action.dtype == torch.float32)
 
     def _kernel_dealt_step(
         self, obs: torch.Tensor, action: torch.Tensor, assignment: torch.Tensor, generator: torch.Generator
     ) -> torch.Tensor:
-        """:meth:`step`'s dealt branch with the AMX kernel, in three native calls instead of
-        ~15 torch ops: the input normalized, dealt and rounded to bf16 in one pass
-        (:func:`~mbexplore.models.kernels.gather_model_input`), the members' layers, and the
+        """:meth:`step`'s dealt branch with a native forward (AMX bf16 or AVX-512 fp32), in three
+        native calls instead of ~15 torch ops: the input normalized, dealt (and for bf16 rounded) in
+        one pass (``ensemble.gather_input``), the members' layers, and the
         clamp, the sample and the delta in one pass back to particle order
         (:func:`~mbexplore.models.kernels.sample_next_obs`). The same random draws in the same
         order as the torch branch; the same values but for exp's last bits. (N, O) -> (N, O)."""
         ensemble = self._planning_ensemble
         n, padded = obs.shape[0], assignment.numel()
-        h = kernels.gather_model_input(self.raw_input(obs, action), self.normalizer.mean, self.normalizer.std,
-                                       assignment, ensemble.input_width)
+        h = ensemble.gather_input(self.raw_input(obs, action), self.normalizer.mean, self.normalizer.std, assignment)
         mean, raw_logvar = ensemble.kernel_forward_padded(h.view(self.num_elites, padded // self.num_elites, -1),
                                                           self._elite_members())
         noise = torch.randn((n, self.obs_dim), generator=generator, dtype=torch.float32)

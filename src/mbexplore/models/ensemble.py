@@ -22,8 +22,9 @@ from mbexplore.config import MbexploreWarning
 from mbexplore.models import kernels
 
 PLANNING_KERNELS = ("auto", "torch")
-"""``planner.kernel``: "auto" runs bf16 CPU planning's layers in the native AMX kernel
-where it can be built (:class:`FoldedBiasEnsemble`); "torch" never does."""
+"""``planner.kernel``: "auto" runs CPU planning's forward in a native kernel where it can be
+built: bf16 in the AMX kernel (:class:`FoldedBiasEnsemble`), fp32 in the AVX-512 one
+(:class:`NativeFp32Ensemble`); "torch" never does."""
 
 ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 _INPLACE = {
@@ -349,15 +350,16 @@ class KernelFallbackWarning(MbexploreWarning):
 _KERNEL_FALLBACK_WARNED = False
 
 
-def _warn_kernel_fallback(status: kernels.KernelStatus) -> None:
+def _warn_kernel_fallback(status: kernels.KernelStatus, what: str = "AMX, but the fused bf16 layer",
+                          slower: str = "1.7-1.9x") -> None:
     """Once per process, and only where the CPU has what the kernel needs (elsewhere torch's
     kernels are simply the path, nothing to warn about)."""
     global _KERNEL_FALLBACK_WARNED
     if status.cpu_supported and not _KERNEL_FALLBACK_WARNED:
         _KERNEL_FALLBACK_WARNED = True
         warnings.warn(KernelFallbackWarning(
-            f"planner.kernel=auto: this CPU has AMX, but the fused bf16 layer is unavailable ({status.reason}); "
-            "planning runs torch's kernels instead, 1.7-1.9x slower per step where measured (planner.kernel=torch "
+            f"planner.kernel=auto: this CPU has {what} is unavailable ({status.reason}); "
+            f"planning runs torch's kernels instead, {slower} slower per step where measured (planner.kernel=torch "
             "asks for that and silences this)"), stacklevel=4)
 
 
@@ -477,6 +479,18 @@ class FoldedBiasEnsemble:
     def __call__(self, x, members=None, workspace=None):
         return self.forward(x, members, workspace)
 
+    @property
+    def native_forward(self) -> bool:
+        """Whether the forward runs natively (:meth:`kernel_forward_padded`, :meth:`gather_input`;
+        fp32 outputs, ``outputs=`` accepted)."""
+        return self.uses_amx_kernel
+
+    def gather_input(self, raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+                     assignment: torch.Tensor) -> torch.Tensor:
+        """A dealt model step's first-layer input for :meth:`kernel_forward_padded`: (P, :attr:`input_width`)
+        bf16 (:func:`mbexplore.models.kernels.gather_model_input`)."""
+        return kernels.gather_model_input(raw, mean, std, assignment, self.input_width)
+
     def forward(
         self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -569,3 +583,115 @@ class FoldedBiasEnsemble:
         if self.uses_amx_kernel:
             return kernels.soft_clamp(raw_logvar.float(), self._min_logvar32, self._max_logvar32)
         return soft_clamp_logvar(raw_logvar, self.min_logvar, self.max_logvar)
+
+
+class NativeFp32Ensemble:
+    """An fp32 inference copy of a :class:`GaussianEnsemble` for the native AVX-512 forward
+    (:func:`mbexplore.models.kernels.fp32_forward`), which fp32 planning runs where it can be
+    built (``planner.kernel=auto`` on a CPU with AVX-512).
+
+    The same weights and the same fp32 arithmetic as the ensemble's own inference forward, in one
+    native call instead of three torch passes per layer (bmm, bias, activation): each hidden
+    layer's sums start from the bias and take SiLU / ReLU while in registers, and each member's
+    rows go through every layer 48 at a time. The outputs agree with the ensemble's to fp32
+    rounding (the sums in another order, SiLU within a few units in the last place), not bit
+    for bit. Rebuilt after every training (``DynamicsModel.weights_changed``).
+
+    The interface of :class:`FoldedBiasEnsemble` with the kernel: :meth:`forward`,
+    :meth:`forward_unclamped` (``outputs=``), :meth:`kernel_forward_padded`,
+    :meth:`gather_input`, :meth:`clamp_logvar` (the native clamp), :attr:`kernel_logvar_bounds`.
+    A copy unpickled where the library cannot run forwards to the ensemble it was made from.
+    """
+
+    uses_amx_kernel = False
+
+    @staticmethod
+    def supports(ensemble: GaussianEnsemble) -> bool:
+        """Whether the native fp32 forward can run this ensemble here (fp32 CPU weights, an activation
+        the kernel has, the library built)."""
+        activation = next((name for name, cls in ACTIVATIONS.items() if type(ensemble.activation) is cls), None)
+        return (ensemble.head.weight.device.type == "cpu" and ensemble.head.weight.dtype == torch.float32
+                and activation in kernels.ACTIVATION_CODES and kernels.native_status().available)
+
+    def __init__(self, ensemble: GaussianEnsemble):
+        if not self.supports(ensemble):
+            raise ValueError("the native fp32 forward needs fp32 CPU weights, SiLU or ReLU, and the AVX-512 "
+                             f"library ({kernels.native_status().reason})")
+        self.in_size, self.out_size, self.ensemble_size = ensemble.in_size, ensemble.out_size, ensemble.ensemble_size
+        self.dtype = torch.float32
+        self._ensemble = ensemble
+        self._activation = next(name for name, cls in ACTIVATIONS.items() if type(ensemble.activation) is cls)
+        layers = [*ensemble.hidden, ensemble.head]
+        with torch.no_grad():
+            packed = [kernels.pack_fp32_weight(layer.weight, layer.bias) for layer in layers]
+            self._min_logvar32 = ensemble.min_logvar.detach().float().clone()  # a snapshot, as the weights
+            self._max_logvar32 = ensemble.max_logvar.detach().float().clone()
+        self._weights = [w for w, _ in packed]  # (B, k * n16) each, column panels
+        self._biases = [b for _, b in packed]  # (B, n16)
+        self._widths = [layer.weight.shape[-1] for layer in layers]
+        self.native_forward = True
+
+    def __setstate__(self, state: dict) -> None:
+        # A copy (copy.deepcopy comes here) made where the library cannot run, as after a move to
+        # another machine: the ensemble it was made from runs the same layers with torch's kernels.
+        self.__dict__.update(state)
+        self.native_forward = kernels.native_status().available
+
+    @property
+    def input_width(self) -> int:
+        return self.in_size
+
+    def __call__(self, x, members=None, workspace=None):
+        return self.forward(x, members, workspace)
+
+    def forward(
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (B', N, in) -> mean, logvar (B', N, out) fp32."""
+        mean, raw_logvar = self.forward_unclamped(x, members, workspace)
+        return mean, self.clamp_logvar(raw_logvar)
+
+    def forward_unclamped(
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None,
+        outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`GaussianEnsemble.forward_unclamped` natively: x (B', N, in), a stride-0 broadcast over
+        the members read once -> mean, raw log-variance (B', N, out) fp32; ``outputs`` as
+        :func:`mbexplore.models.kernels.amx_bf16_head` takes them. ``workspace`` is not needed."""
+        if not self.native_forward:
+            if outputs is not None:
+                raise ValueError("outputs= needs the native forward (native_forward)")
+            return self._ensemble.forward_unclamped(x, members, workspace)
+        x = x.float()
+        if x.shape[0] > 1 and x.stride(0) == 0:
+            x = x[0].contiguous().unsqueeze(0).expand(x.shape[0], -1, -1)
+        else:
+            x = x.contiguous()
+        return self.kernel_forward_padded(x, members, outputs)
+
+    def kernel_forward_padded(
+        self, h: torch.Tensor, members: torch.Tensor | None = None,
+        outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The native forward from a first-layer input as :meth:`gather_input` makes it: h (B', N,
+        in) fp32, contiguous per member -> mean, raw log-variance (B', N, out) fp32."""
+        weights, biases = self._weights, self._biases
+        if members is not None:
+            weights, biases = [w[members] for w in weights], [b[members] for b in biases]
+        return kernels.fp32_forward(h, weights, biases, self._widths, self._activation, self.out_size, out=outputs)
+
+    def gather_input(self, raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+                     assignment: torch.Tensor) -> torch.Tensor:
+        """A dealt model step's normalized, dealt input: (P, in) fp32
+        (:func:`mbexplore.models.kernels.gather_model_input_fp32`)."""
+        return kernels.gather_model_input_fp32(raw, mean, std, assignment)
+
+    @property
+    def kernel_logvar_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._min_logvar32, self._max_logvar32
+
+    def clamp_logvar(self, raw_logvar: torch.Tensor) -> torch.Tensor:
+        """The soft clamp of :meth:`GaussianEnsemble.clamp_logvar`, by the native fp32 pass."""
+        if not self.native_forward:
+            return soft_clamp_logvar(raw_logvar, self._min_logvar32, self._max_logvar32)
+        return kernels.soft_clamp(raw_logvar.float(), self._min_logvar32, self._max_logvar32)

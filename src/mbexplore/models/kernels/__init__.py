@@ -1,18 +1,26 @@
 """Optional native kernels for planning, compiled on first use and cached.
 
-One native library so far, ``amx_bf16_layer.c``, for CPUs with AMX-BF16 and
-AVX512-BF16: :func:`amx_bf16_forward` (the whole bf16 forward in one call: each hidden
-layer's matmul and activation fused, the output head's fp32 sums), which bf16
-planning runs (:class:`~mbexplore.models.ensemble.FoldedBiasEnsemble`), its parts one
-layer at a time (:func:`amx_bf16_layer`, :func:`amx_bf16_head`), :func:`soft_clamp`
-(the log-variance clamp in one pass), and the two data passes of a dealt model step
-around the forward (:func:`gather_model_input`, :func:`sample_next_obs`; used by
-``DynamicsModel.step``).
-It is compiled with the system C compiler (``$CC``, else ``cc``) into
+Two native libraries:
+
+* ``avx512_planning.c``, for CPUs with AVX-512 (F, BW, VL, DQ; :func:`native_status`):
+  :func:`fp32_forward` (the whole fp32 forward in one call, each hidden layer's matmul,
+  bias and activation fused; fp32 planning runs it,
+  :class:`~mbexplore.models.ensemble.NativeFp32Ensemble`), :func:`soft_clamp` (the
+  log-variance clamp in one pass), and the data passes of a dealt model step around a
+  native forward (:func:`gather_model_input` for fp32, :func:`sample_next_obs`; used by
+  ``DynamicsModel.step``);
+* ``amx_bf16_layer.c``, for CPUs with AMX-BF16 and AVX512-BF16 as well
+  (:func:`amx_bf16_status`): :func:`amx_bf16_forward` (the whole bf16 forward in one call:
+  each hidden layer's matmul and activation fused, the output head's fp32 sums), which
+  bf16 planning runs (:class:`~mbexplore.models.ensemble.FoldedBiasEnsemble`), its parts
+  one layer at a time (:func:`amx_bf16_layer`, :func:`amx_bf16_head`), and the bf16
+  input pass (:func:`gather_model_input` for bf16).
+
+Each is compiled with the system C compiler (``$CC``, else ``cc``) into
 ``$MBEXPLORE_CACHE_DIR`` (default ``~/.cache/mbexplore``) the first time a process
 asks for it, and loaded with ctypes. Where any part is missing (another CPU or OS,
-no compiler, the kernel refused by the OS), :func:`amx_bf16_status` says why and
-planning runs torch's kernels instead, which compute the same layer.
+no compiler, the kernel refused by the OS), the status says why and planning runs
+torch's kernels instead, which compute the same layers.
 """
 
 from __future__ import annotations
@@ -29,16 +37,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
-SOURCE = Path(__file__).with_name("amx_bf16_layer.c")
-CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-fopenmp", "-ffp-contract=off", "-mavx512f", "-mavx512bw",
-          "-mavx512vl", "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
+NATIVE_SOURCE = Path(__file__).with_name("avx512_planning.c")
+NATIVE_CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-fopenmp", "-ffp-contract=off", "-mavx512f", "-mavx512bw",
+                 "-mavx512vl", "-mavx512dq")
 """-fopenmp: the kernel's threads come from libgomp, the OpenMP runtime torch's CPU
 wheels load under the same soname, so both share one pool of already-running threads.
 -ffp-contract=off: a multiply and an add written apart stay apart (rounded twice, as torch's
 elementwise ops do); the fused multiply-adds the kernel wants are written as such."""
+NATIVE_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512dq")
+
+SOURCE = Path(__file__).with_name("amx_bf16_layer.c")
+CFLAGS = (*NATIVE_CFLAGS[:-1], "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
 
 REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")
+FP32_PANEL = 64  # PANEL in avx512_planning.c: the column panels of fp32_forward's packed weights
 ACTIVATION_CODES = {"none": 0, "silu": 1, "relu": 2}
 MAX_COLUMN_PERIOD = 4096  # MAX_PERIOD in the C source: its per-column tables' length
 
@@ -53,9 +67,11 @@ class KernelStatus:
     cpu_supported: bool = False  # the CPU has every flag the kernel needs (so a failure is worth a warning)
 
 
-_lock = threading.Lock()
+_lock = threading.RLock()  # amx_bf16_status asks native_status under it
 _status: KernelStatus | None = None
-_library: ctypes.CDLL | None = None
+_library: ctypes.CDLL | None = None  # the AMX library
+_native_status: KernelStatus | None = None
+_native: ctypes.CDLL | None = None  # the AVX-512 library
 
 
 def cache_dir() -> Path:
@@ -77,12 +93,12 @@ def cpu_flags() -> set[str]:
     return set()
 
 
-def _compile(compiler: str, target: Path) -> str | None:
+def _compile(compiler: str, target: Path, source: Path = SOURCE, cflags: tuple[str, ...] = CFLAGS) -> str | None:
     """Build the shared library at ``target`` (atomically); an error message, or None."""
     partial = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
-        done = subprocess.run([compiler, *CFLAGS, str(SOURCE), "-o", str(partial)],
+        done = subprocess.run([compiler, *cflags, str(source), "-o", str(partial)],
                               capture_output=True, text=True, timeout=300)
         if done.returncode != 0:
             lines = (done.stderr or done.stdout).strip().splitlines()
@@ -110,6 +126,74 @@ def _cpu_supported() -> bool:
             and all(flag in cpu_flags() for flag in REQUIRED_CPU_FLAGS))
 
 
+def _build_and_load(source_path: Path, cflags: tuple[str, ...], required: tuple[str, ...],
+                    what: str) -> tuple[KernelStatus, ctypes.CDLL | None]:
+    """Build (once, into the cache) and load one native library; its status, and the library or None."""
+    if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
+        return KernelStatus(False, f"needs Linux on x86_64 (this is {platform.system()} on {platform.machine()})"), None
+    missing = [flag for flag in required if flag not in cpu_flags()]
+    if missing:
+        return KernelStatus(False, f"this CPU lacks {', '.join(missing)}"), None
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not compiler:
+        return KernelStatus(False, "no C compiler found (set CC, or install gcc)", cpu_supported=True), None
+    try:
+        source = source_path.read_bytes()
+    except OSError as err:
+        return KernelStatus(False, f"its source is missing from the installed package: {err}", cpu_supported=True), None
+    key = hashlib.sha256(source + " ".join((compiler, *cflags)).encode()).hexdigest()[:16]
+    target = cache_dir() / "kernels" / f"{source_path.stem}-{key}.so"
+    for attempt in range(2):  # a cached file that does not load (cut short, say) is built again once
+        if attempt or not target.is_file():
+            error = _compile(compiler, target, source_path, cflags)
+            if error:
+                return KernelStatus(False, error, cpu_supported=True), None
+        try:
+            library = ctypes.CDLL(str(target), use_errno=True)
+            return KernelStatus(True, f"{what} compiled and loaded", target, cpu_supported=True), library
+        except OSError as err:
+            if attempt:
+                return KernelStatus(False, f"cannot load {target}: {err}", cpu_supported=True), None
+    raise AssertionError("unreachable")
+
+
+def _load_native() -> KernelStatus:
+    global _native
+    try:
+        status, library = _build_and_load(NATIVE_SOURCE, NATIVE_CFLAGS, NATIVE_CPU_FLAGS, "the AVX-512 library")
+    except Exception as err:  # noqa: BLE001 - a home-less user, an unreadable cache: report, never raise
+        flags = cpu_flags()
+        return KernelStatus(False, f"{type(err).__name__}: {err}", cpu_supported=all(f in flags for f in NATIVE_CPU_FLAGS))
+    if library is None:
+        return status
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
+    library.mbx_soft_clamp.restype = None
+    library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
+    library.mbx_sample_step.restype = ctypes.c_int
+    library.mbx_gather_input_f32.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ctypes.c_int]
+    library.mbx_gather_input_f32.restype = ctypes.c_int
+    library.mbx_fp32_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
+                                         ptr, ptr, i64, i64]
+    library.mbx_fp32_forward.restype = ctypes.c_int
+    library.mbx_fp32_panel_width.restype = ctypes.c_int64
+    if library.mbx_fp32_panel_width() != FP32_PANEL:
+        return KernelStatus(False, f"its panel width is {library.mbx_fp32_panel_width()}, not {FP32_PANEL}",
+                            cpu_supported=True)
+    _native = library
+    return status
+
+
+def native_status() -> KernelStatus:
+    """Build and load the AVX-512 library once per process (fp32 planning's forward, the clamp and
+    the model step's passes); later calls return the first answer."""
+    global _native_status
+    with _lock:
+        if _native_status is None:
+            _native_status = _load_native()
+        return _native_status
+
+
 def _try_load() -> KernelStatus:
     global _library
     if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
@@ -117,27 +201,12 @@ def _try_load() -> KernelStatus:
     missing = [flag for flag in REQUIRED_CPU_FLAGS if flag not in cpu_flags()]
     if missing:
         return KernelStatus(False, f"this CPU lacks {', '.join(missing)}")
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not compiler:
-        return KernelStatus(False, "no C compiler found (set CC, or install gcc)", cpu_supported=True)
-    try:
-        source = SOURCE.read_bytes()
-    except OSError as err:
-        return KernelStatus(False, f"its source is missing from the installed package: {err}", cpu_supported=True)
-    key = hashlib.sha256(source + " ".join((compiler, *CFLAGS)).encode()).hexdigest()[:16]
-    target = cache_dir() / "kernels" / f"amx_bf16_layer-{key}.so"
-    library = None
-    for attempt in range(2):  # a cached file that does not load (cut short, say) is built again once
-        if attempt or not target.is_file():
-            error = _compile(compiler, target)
-            if error:
-                return KernelStatus(False, error, cpu_supported=True)
-        try:
-            library = ctypes.CDLL(str(target), use_errno=True)
-            break
-        except OSError as err:
-            if attempt:
-                return KernelStatus(False, f"cannot load {target}: {err}", cpu_supported=True)
+    base = native_status()  # the clamp and the sampling pass the bf16 path uses
+    if not base.available:
+        return KernelStatus(False, f"its AVX-512 library is unavailable: {base.reason}", cpu_supported=True)
+    status, library = _build_and_load(SOURCE, CFLAGS, REQUIRED_CPU_FLAGS, "the AMX library")
+    if library is None:
+        return status
     if library.mbx_request_amx() != 0:
         error = ctypes.get_errno()
         return KernelStatus(False, "the OS refused this process the AMX tile state (arch_prctl"
@@ -146,17 +215,13 @@ def _try_load() -> KernelStatus:
     library.mbx_amx_layer.argtypes = [ptr, i64, i64, i64, i64, ptr, i64, ptr, ctypes.c_int, i64, ctypes.c_int,
                                       ptr, ptr, i64, i64]
     library.mbx_amx_layer.restype = ctypes.c_int
-    library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
-    library.mbx_soft_clamp.restype = None
     library.mbx_amx_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
                                         ptr, ptr, i64, i64]
     library.mbx_amx_forward.restype = ctypes.c_int
     library.mbx_gather_input.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, i64, ctypes.c_int]
     library.mbx_gather_input.restype = ctypes.c_int
-    library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
-    library.mbx_sample_step.restype = ctypes.c_int
     _library = library
-    return KernelStatus(True, "compiled and loaded", target, cpu_supported=True)
+    return KernelStatus(True, "compiled and loaded", status.path, cpu_supported=True)
 
 
 def amx_bf16_status() -> KernelStatus:
@@ -295,8 +360,7 @@ def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torc
     contiguous (..., O) fp32 tensor. Its exp and log1p are short polynomials, within
     ~1e-6 of torch's.
     """
-    if _library is None:
-        raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
+    _need_native()
     columns = raw.shape[-1]
     rows = raw.numel() // max(columns, 1)
     if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (raw, low, high)):
@@ -309,14 +373,14 @@ def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torc
     if low.numel() != columns or high.numel() != columns:
         raise ValueError(f"bounds must have {columns} values")
     out = torch.empty(raw.shape, dtype=torch.float32)
-    _library.mbx_soft_clamp(flat_rows.data_ptr(), rows, flat_rows.stride(0) if rows > 1 else columns, columns,
+    _native.mbx_soft_clamp(flat_rows.data_ptr(), rows, flat_rows.stride(0) if rows > 1 else columns, columns,
                             low.data_ptr(), high.data_ptr(), out.data_ptr(), torch.get_num_threads())
     return out
 
 
 def gather_model_input(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, assignment: torch.Tensor,
                        width: int) -> torch.Tensor:
-    """The first layer's bf16 input for a dealt model step, in one native pass.
+    """The first layer's bf16 input for a dealt model step, in one native pass (the AMX library).
 
     raw: (N, I) fp32 unnormalized model inputs (``DynamicsModel.raw_input``); mean, std: (I,) or
     (1, I), the normalizer's; assignment: (P,) int64, a dealing of the N particles padded to P
@@ -327,27 +391,114 @@ def gather_model_input(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
     """
     if _library is None:
         raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
+    raw, mean, std, assignment = _gather_inputs(raw, mean, std, assignment, width)
     rows, in_size = raw.shape
-    if raw.dtype != torch.float32 or raw.device.type != "cpu" or not in_size <= width:
-        raise ValueError(f"raw must be fp32 CPU (N, I) with I <= {width} (got {tuple(raw.shape)}, {raw.dtype})")
-    if assignment.dtype != torch.int64 or assignment.dim() != 1 or assignment.device.type != "cpu":
-        raise ValueError("assignment must be a 1-d int64 CPU tensor")
-    if assignment.numel() < rows:
-        raise ValueError(f"assignment has {assignment.numel()} slots for {rows} particles")
-    raw = raw.contiguous()
-    if mean.device.type != "cpu" or std.device.type != "cpu":
-        raise ValueError("mean and std must be CPU tensors")
-    mean = mean.detach().reshape(-1).float().contiguous()
-    std = std.detach().reshape(-1).float().contiguous()
-    if mean.numel() != in_size or std.numel() != in_size:
-        raise ValueError(f"mean and std must have {in_size} values")
-    assignment = assignment.contiguous()
     out = torch.empty(assignment.numel(), width, dtype=torch.bfloat16)
     code = _library.mbx_gather_input(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),
                                      mean.data_ptr(), std.data_ptr(), out.data_ptr(), width, torch.get_num_threads())
     if code == -3:
         raise ValueError(f"assignment values must be slots in [0, {assignment.numel()})")
     return out
+
+
+def gather_model_input_fp32(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+                            assignment: torch.Tensor) -> torch.Tensor:
+    """:func:`gather_model_input` for :func:`fp32_forward` (the AVX-512 library): (P, I) fp32, row j
+    ``(raw[p] - mean) / std`` for ``p = assignment[j]``, zeros for a padding slot; no ones column
+    (the fp32 forward adds its biases itself)."""
+    _need_native()
+    raw, mean, std, assignment = _gather_inputs(raw, mean, std, assignment, raw.shape[-1])
+    rows, in_size = raw.shape
+    out = torch.empty(assignment.numel(), in_size, dtype=torch.float32)
+    code = _native.mbx_gather_input_f32(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),
+                                        mean.data_ptr(), std.data_ptr(), out.data_ptr(), torch.get_num_threads())
+    if code == -3:
+        raise ValueError(f"assignment values must be slots in [0, {assignment.numel()})")
+    return out
+
+
+def _gather_inputs(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, assignment: torch.Tensor,
+                   width: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The gathers' arguments checked and made contiguous fp32 / int64."""
+    if raw.dim() != 2 or raw.dtype != torch.float32 or raw.device.type != "cpu" or not raw.shape[1] <= width:
+        raise ValueError(f"raw must be fp32 CPU (N, I) with I <= {width} (got {tuple(raw.shape)}, {raw.dtype})")
+    rows, in_size = raw.shape
+    if assignment.dtype != torch.int64 or assignment.dim() != 1 or assignment.device.type != "cpu":
+        raise ValueError("assignment must be a 1-d int64 CPU tensor")
+    if assignment.numel() < rows:
+        raise ValueError(f"assignment has {assignment.numel()} slots for {rows} particles")
+    if mean.device.type != "cpu" or std.device.type != "cpu":
+        raise ValueError("mean and std must be CPU tensors")
+    mean = mean.detach().reshape(-1).float().contiguous()
+    std = std.detach().reshape(-1).float().contiguous()
+    if mean.numel() != in_size or std.numel() != in_size:
+        raise ValueError(f"mean and std must have {in_size} values")
+    return raw.contiguous(), mean, std, assignment.contiguous()
+
+
+def _need_native() -> None:
+    if _native is None:
+        raise RuntimeError("the AVX-512 kernels are not loaded (see native_status())")
+
+
+def pack_fp32_weight(weight: torch.Tensor, bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One layer's member weights and biases in :func:`fp32_forward`'s layout.
+
+    weight: (B, k, n), bias: (B, 1, n) or (B, n). Returns the weights as (B, k * n16) fp32,
+    n16 = n rounded up to 16 with zero columns, cut into column panels of :data:`FP32_PANEL`
+    (the last one narrower), each its k rows of its columns, one after another; and the
+    biases as (B, n16), zero-padded the same way.
+    """
+    batch, k, n = weight.shape
+    padded = -(-n // 16) * 16
+    weight = F.pad(weight.detach().float(), (0, padded - n))
+    panels = [weight[:, :, c0:c0 + FP32_PANEL].reshape(batch, -1) for c0 in range(0, padded, FP32_PANEL)]
+    bias = F.pad(bias.detach().float().reshape(batch, n), (0, padded - n))
+    return torch.cat(panels, dim=1).contiguous(), bias.contiguous()
+
+
+def fp32_forward(x: torch.Tensor, packed: list[torch.Tensor], biases: list[torch.Tensor], widths: list[int],
+                 activation: str, out_size: int,
+                 out: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The whole fp32 forward of an ensemble in one native call, depth first (48 rows of a member
+    through every layer before the next 48): each hidden layer ``activation(h @ w + b)`` in
+    registers, the head's ``h @ w + b`` split into mean and raw log-variance.
+
+    x: (B, N, I) fp32, contiguous per member (or a stride-0 broadcast over members);
+    packed, biases: per layer (hidden layers, then the head) from :func:`pack_fp32_weight`,
+    for the same B members; widths: the layers' real output widths (the head's 2 x out_size).
+    Returns mean and raw log-variance, (B, N, out_size) fp32 each, into ``out`` when given
+    (as :func:`amx_bf16_head` takes it).
+    """
+    _need_native()
+    if len(packed) != len(biases) or len(packed) != len(widths) or len(packed) < 1:
+        raise ValueError("packed, biases and widths need one entry per layer (the head last)")
+    if x.dim() != 3 or x.dtype != torch.float32 or x.device.type != "cpu":
+        raise ValueError(f"x must be a (B, N, I) fp32 CPU tensor (got {tuple(x.shape)}, {x.dtype}, {x.device})")
+    batch, rows, in_size = x.shape
+    if ((in_size > 1 and x.stride(2) != 1) or (rows > 1 and x.stride(1) != in_size)
+            or (batch > 1 and x.stride(0) not in (0, rows * in_size))):
+        raise ValueError("fp32_forward needs x contiguous per member (member stride 0 or rows * I)")
+    if widths[-1] != 2 * out_size:
+        raise ValueError(f"the head's width must be 2 x out_size = {2 * out_size} (got {widths[-1]})")
+    ks = [in_size, *widths[:-1]]
+    padded = [-(-n // 16) * 16 for n in widths]
+    for weights, bias, k, n in zip(packed, biases, ks, padded):
+        if (weights.shape != (batch, k * n) or bias.shape != (batch, n) or weights.dtype != torch.float32
+                or bias.dtype != torch.float32 or not weights.is_contiguous() or not bias.is_contiguous()
+                or weights.device.type != "cpu" or bias.device.type != "cpu"):
+            raise ValueError(f"packed layers must be contiguous fp32 CPU (B={batch}, k x n16 = {k} x {n}) weights "
+                             f"and (B, n16) biases from pack_fp32_weight (x {tuple(x.shape)})")
+    mean, logvar = _head_outputs(batch, rows, padded[-1], out_size, out)
+    count = len(packed)
+    pointers = ctypes.c_void_p * count
+    int64s = ctypes.c_int64 * count
+    _check(_native.mbx_fp32_forward(x.data_ptr(), _member_stride(x), batch, rows, count - 1,
+                                    pointers(*(w.data_ptr() for w in packed)), pointers(*(b.data_ptr() for b in biases)),
+                                    int64s(*ks), int64s(*padded), ACTIVATION_CODES[activation], torch.get_num_threads(),
+                                    mean.data_ptr(), logvar.data_ptr(), out_size, mean.stride(0)),
+           "the fp32 forward could not allocate its strip buffers")
+    return mean, logvar
 
 
 def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: torch.Tensor, noise: torch.Tensor,
@@ -360,8 +511,7 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
     soft clamp's bounds. For particle p on row j: ``mean[j] + exp(0.5 clamp(raw[j])) * noise[p]``,
     plus ``obs[p]`` on the delta dims (``DynamicsModel.step`` and ``to_next_obs``).
     """
-    if _library is None:
-        raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
+    _need_native()
     padded, out_size = mean.shape
     rows = obs.shape[0]
     tensors = (mean, raw_logvar, noise, obs, low, high)
@@ -382,7 +532,7 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
     low = low.detach().reshape(-1).float().contiguous()
     high = high.detach().reshape(-1).float().contiguous()
     out = torch.empty(rows, out_size, dtype=torch.float32)
-    code = _library.mbx_sample_step(mean.data_ptr(), raw_logvar.data_ptr(), out_size, assignment.data_ptr(), padded,
+    code = _native.mbx_sample_step(mean.data_ptr(), raw_logvar.data_ptr(), out_size, assignment.data_ptr(), padded,
                                     rows, noise.data_ptr(), obs.data_ptr(), mask.data_ptr(), low.data_ptr(),
                                     high.data_ptr(), out.data_ptr(), torch.get_num_threads())
     if code == -2:

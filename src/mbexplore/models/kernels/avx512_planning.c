@@ -1,0 +1,381 @@
+/*
+ * The planning kernels that need only AVX-512 (F, BW, VL, DQ): the fp32 forward of the ensemble,
+ * fused, and the data passes of a model step around a native forward (the input, the sampling).
+ * amx_bf16_layer.c holds the bf16 forward (AMX) and builds on this library's passes.
+ *
+ * Why a native fp32 forward: torch runs an fp32 hidden layer as three passes, a bmm (MKL), the
+ * bias added in place, SiLU in place, each reading and writing the layer's whole output; at the
+ * cart-pole planner's shape (5 members x 1,344 rows, 192 x 192) the bmm took 1.85 ms and the layer
+ * 2.27 ms, where the kernel below takes 1.59 ms for the matmul with the bias and 2.0 ms with the
+ * SiLU (tests/test_native_fp32.py checks the values; benchmarks/ab_planning.py the step). Here
+ * each 6 x 64 block of outputs is summed in 24 zmm registers, starting from the bias, and SiLU is
+ * applied to the registers before the one store; each member's rows go through every layer, 48
+ * rows at a time, before the next rows (depth first, as the AMX forward), so no layer's output
+ * leaves the core's L2.
+ *
+ * What it computes is torch's fp32 layer but for rounding: the sum of a row's products in k order
+ * from the bias (torch: the products' sum in MKL's order, then the bias), and SiLU within 2 units
+ * in the last place of the exact value (torch's: 1.2; see exp16 and silu32). Every output is
+ * computed by one thread in a fixed order, so
+ * results do not depend on the thread count.
+ */
+#include <immintrin.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+enum { ACT_NONE = 0, ACT_SILU = 1, ACT_RELU = 2 }; /* as in amx_bf16_layer.c and kernels.ACTIVATION_CODES */
+
+/* exp(y) = 2^n exp(r), n = round(y log2(e)), r = y - n ln(2) in [-ln(2)/2, ln(2)/2] (ln(2) in two
+ * parts, so r keeps its bits: with 2^(y log2(e)) instead, the rounding of y log2(e) alone costs
+ * ~|y| x 1e-7 relative, 30 units in the last place at y = -50), exp(r) by its Taylor series to r^7
+ * (truncation < 1e-8 relative). y is clamped to [-150 ln 2, 128 ln 2], where 2^n is 0 and +inf in
+ * fp32 (results below 2^-126 are subnormal, with fewer bits, as fp32 has). */
+static inline __m512 exp16(__m512 y) {
+    /* max / min return their second operand when either is NaN: y second keeps a NaN */
+    y = _mm512_min_ps(_mm512_set1_ps(88.72283935546875f), _mm512_max_ps(_mm512_set1_ps(-103.97208404541016f), y));
+    const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(y, _mm512_set1_ps(1.44269504088896341f)),
+                                          _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), y); /* ln 2's first 16 bits: n x it is exact */
+    r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187e-06f), r);    /* the rest of ln 2 */
+    __m512 p = _mm512_set1_ps(1.0f / 5040.0f);
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720.0f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120.0f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24.0f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6.0f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+    return _mm512_scalef_ps(p, n);
+}
+
+/* softplus(y) = max(y, 0) + log1p(exp(-|y|)); log1p(e) = 2 atanh(s) with s = e / (2 + e) in
+ * [0, 1/3], by its series to s^11 (error < 1e-7). */
+static inline __m512 softplus16(__m512 y) {
+    __m512 e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(y)));
+    __m512 d = _mm512_add_ps(e, _mm512_set1_ps(2.0f));
+    __m512 r = _mm512_rcp14_ps(d);
+    r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
+    __m512 s = _mm512_mul_ps(e, r), s2 = _mm512_mul_ps(s, s);
+    __m512 q = _mm512_set1_ps(1.0f / 11.0f);
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 9.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 7.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 5.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 3.0f));
+    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f));
+    return _mm512_fmadd_ps(_mm512_add_ps(s, s), q, _mm512_max_ps(y, _mm512_setzero_ps()));
+}
+
+/* PETS A.1's soft clamp of a log-variance between lo and hi (soft_clamp_logvar in ensemble.py). */
+static inline __m512 soft_clamp16(__m512 raw, __m512 lo, __m512 hi) {
+    __m512 l = _mm512_sub_ps(hi, softplus16(_mm512_sub_ps(hi, raw)));
+    __m512 y = _mm512_add_ps(lo, softplus16(_mm512_sub_ps(l, lo)));
+    /* softplus16's max and min drop a NaN; torch's clamp keeps it, and so does this */
+    return _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask(raw, raw, _CMP_UNORD_Q), raw);
+}
+
+/* Values taken 16 at a time from rows of `cols` meet the same columns again every lcm(cols, 16)
+ * values (a multiple of 16): per-column tables repeated over that period give each vector its
+ * columns as one aligned slice. The period, or -1 when it exceeds the tables' MAX_PERIOD. */
+enum { MAX_PERIOD = 4096 };
+static int64_t column_period(int64_t cols) {
+    int64_t period = 16;
+    while (period % cols) period += 16;
+    return period <= MAX_PERIOD ? period : -1;
+}
+
+/* The clamp's bounds repeated over `period` values. */
+static void repeat_bounds(const float *lo, const float *hi, int64_t cols, int64_t period, float *lo_rep,
+                          float *hi_rep) {
+    for (int64_t i = 0; i < period; i++) lo_rep[i] = lo[i % cols], hi_rep[i] = hi[i % cols];
+}
+
+/*
+ * out[r, c] = the soft clamp of raw[r * raw_stride + c] between lo[c] and hi[c], r < rows, c < cols;
+ * out (rows, cols) contiguous fp32. Threads only for arrays big enough to pay for them.
+ */
+void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t cols, const float *lo,
+                    const float *hi, float *out, int threads) {
+    const int64_t total = rows * cols;
+    if (total <= 0) return;
+    /* Contiguous rows are one flat array: 16 values per vector whatever the row length (a row at a
+     * time, the planner's 4-value rows filled a quarter of each vector). */
+    const int64_t period = column_period(cols);
+    if ((raw_stride == cols || rows == 1) && period > 0) {
+        float lo_rep[MAX_PERIOD] __attribute__((aligned(64))), hi_rep[MAX_PERIOD] __attribute__((aligned(64)));
+        repeat_bounds(lo, hi, cols, period, lo_rep, hi_rep);
+        const int64_t vectors = (total + 15) / 16;
+#pragma omp parallel for num_threads(total >= 65536 ? threads : 1) schedule(static)
+        for (int64_t v = 0; v < vectors; v++) {
+            const int64_t f = 16 * v, left = total - f;
+            const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+            const int64_t phase = f % period;
+            __m512 y = soft_clamp16(_mm512_maskz_loadu_ps(m, raw + f), _mm512_load_ps(lo_rep + phase),
+                                    _mm512_load_ps(hi_rep + phase));
+            _mm512_mask_storeu_ps(out + f, m, y);
+        }
+        return;
+    }
+    const int64_t blocks = (cols + 15) / 16;
+#pragma omp parallel for num_threads(total >= 65536 ? threads : 1) schedule(static)
+    for (int64_t r = 0; r < rows; r++) {
+        for (int64_t b = 0; b < blocks; b++) {
+            const int64_t c0 = 16 * b, left = cols - c0;
+            const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+            __m512 v = _mm512_maskz_loadu_ps(m, raw + r * raw_stride + c0);
+            __m512 y = soft_clamp16(v, _mm512_maskz_loadu_ps(m, lo + c0), _mm512_maskz_loadu_ps(m, hi + c0));
+            _mm512_mask_storeu_ps(out + r * cols + c0, m, y);
+        }
+    }
+}
+
+/*
+ * The sampling half of a model step (DynamicsModel.step, random or fixed dealing), in one pass:
+ * for particle p, dealt to grouped row j (assignment[j] = p),
+ *     logvar = soft_clamp(raw[j]),  prediction = mean[j] + exp(0.5 logvar) * noise[p],
+ *     next[p] = obs[p] + prediction where delta_mask, else prediction,
+ * the torch path's operations in its order (exp differs by < 1e-7 relative). mean, raw:
+ * (padded, out_size) grouped rows; noise, obs, next: (n, out_size) particles, contiguous.
+ * The values are taken 16 at a time in the particles' flat order, the grouped rows' values
+ * gathered (the planner's 4-value rows would fill a quarter of a vector each). Needs
+ * lcm(out_size, 16) <= 4096 and padded * out_size < 2^31. Returns -1 when out of memory, -3 when the
+ * assignment is not a dealing (a value outside [0, padded), or a particle given no row or two).
+ */
+int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const int64_t *assignment,
+                    int64_t padded, int64_t n, const float *noise, const float *obs, const uint8_t *delta_mask,
+                    const float *lo, const float *hi, float *next, int threads) {
+    const int64_t total = n * out_size;
+    if (total <= 0) return 0;
+    const int64_t period = column_period(out_size);
+    if (period < 0) return -2;
+    int32_t *slot = (int32_t *)malloc((size_t)n * sizeof(int32_t));
+    if (!slot) return -1;
+    /* The dealing must give every particle exactly one row: values in [0, padded), each particle's once. */
+    int64_t dealt = 0;
+    for (int64_t p = 0; p < n; p++) slot[p] = -1;
+    for (int64_t j = 0; j < padded; j++) {
+        const int64_t p = assignment[j];
+        if (p < 0 || p >= padded || (p < n && slot[p] >= 0)) {
+            free(slot);
+            return -3;
+        }
+        if (p < n) slot[p] = (int32_t)j, dealt++;
+    }
+    if (dealt != n) {
+        free(slot);
+        return -3;
+    }
+    int32_t particle_of[MAX_PERIOD] __attribute__((aligned(64))), column_of[MAX_PERIOD] __attribute__((aligned(64)));
+    float lo_rep[MAX_PERIOD] __attribute__((aligned(64))), hi_rep[MAX_PERIOD] __attribute__((aligned(64)));
+    uint16_t delta_of[MAX_PERIOD / 16]; /* one mask per 16-value phase */
+    repeat_bounds(lo, hi, out_size, period, lo_rep, hi_rep);
+    for (int64_t i = 0; i < period; i++) particle_of[i] = (int32_t)(i / out_size), column_of[i] = (int32_t)(i % out_size);
+    for (int64_t ph = 0; ph < period / 16; ph++) {
+        uint16_t m = 0;
+        for (int i = 0; i < 16; i++) m |= (uint16_t)((delta_mask[(16 * ph + i) % out_size] ? 1u : 0u) << i);
+        delta_of[ph] = m;
+    }
+    const __m512i stride = _mm512_set1_epi32((int32_t)out_size);
+    const int64_t vectors = (total + 15) / 16;
+#pragma omp parallel for num_threads(total >= 8192 ? threads : 1) schedule(static)
+    for (int64_t v = 0; v < vectors; v++) {
+        const int64_t f = 16 * v, left = total - f, phase = f % period;
+        const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+        const __m512i particle = _mm512_add_epi32(_mm512_set1_epi32((int32_t)((f - phase) / out_size)),
+                                                  _mm512_load_si512((const void *)(particle_of + phase)));
+        const __m512i row = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, particle, slot, 4);
+        const __m512i at = _mm512_add_epi32(_mm512_mullo_epi32(row, stride),
+                                            _mm512_load_si512((const void *)(column_of + phase)));
+        const __m512 mu = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, at, mean, 4);
+        const __m512 r = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, at, raw, 4);
+        const __m512 logvar = soft_clamp16(r, _mm512_load_ps(lo_rep + phase), _mm512_load_ps(hi_rep + phase));
+        const __m512 sd = exp16(_mm512_mul_ps(logvar, _mm512_set1_ps(0.5f)));
+        const __m512 prediction = _mm512_add_ps(mu, _mm512_mul_ps(sd, _mm512_maskz_loadu_ps(m, noise + f)));
+        const __m512 with_obs = _mm512_add_ps(_mm512_maskz_loadu_ps(m, obs + f), prediction);
+        _mm512_mask_storeu_ps(next + f, m, _mm512_mask_mov_ps(prediction, (__mmask16)delta_of[phase / 16], with_obs));
+    }
+    free(slot);
+    return 0;
+}
+
+/*
+ * The first layer's fp32 input for a dealt model step (DynamicsModel.step): out[j] = (raw[p] - mean) / std
+ * with p = assignment[j], zeros for a padding slot (p >= n), as the torch path's normalize, zero
+ * padding and index_select give it. raw: (n, in_size), out: (padded, in_size), contiguous.
+ * Returns -3 if an assignment value is outside [0, padded) (that row written as padding).
+ */
+int mbx_gather_input_f32(const float *raw, int64_t n, int64_t in_size, const int64_t *assignment, int64_t padded,
+                         const float *mean, const float *std, float *out, int threads) {
+    int bad = 0;
+#pragma omp parallel for num_threads(padded * in_size >= 16384 ? threads : 1) schedule(static)
+    for (int64_t j = 0; j < padded; j++) {
+        int64_t p = assignment[j];
+        if (p < 0 || p >= padded) {
+#pragma omp atomic write
+            bad = 1;
+            p = n;
+        }
+        for (int64_t c0 = 0; c0 < in_size; c0 += 16) {
+            const int64_t left = in_size - c0;
+            const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+            __m512 v = _mm512_setzero_ps();
+            if (p < n) /* the same fp32 subtraction and division as Normalizer.normalize */
+                v = _mm512_div_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, raw + p * in_size + c0),
+                                                _mm512_maskz_loadu_ps(m, mean + c0)),
+                                  _mm512_mask_loadu_ps(_mm512_set1_ps(1.0f), m, std + c0));
+            _mm512_mask_storeu_ps(out + j * in_size + c0, m, v);
+        }
+    }
+    return bad ? -3 : 0;
+}
+
+/* SiLU in fp32, x sigmoid(x) = x u' / (1 + u) with u = exp(-|x|) in (0, 1] and u' = 1 for x >= 0,
+ * u for x < 0 (so 1 + u never overflows and the reciprocal's argument is in (1, 2]). The 14-bit
+ * reciprocal with one Newton step is good to ~2^-23. x below about -104 gives u = 0 and -0, as
+ * torch does there; NaN stays NaN. */
+static inline __m512 silu32(__m512 x) {
+    const __m512 one = _mm512_set1_ps(1.0f);
+    const __m512 u = exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(x)));
+    const __m512 d = _mm512_add_ps(u, one);
+    __m512 r = _mm512_rcp14_ps(d);
+    r = _mm512_fmadd_ps(r, _mm512_fnmadd_ps(d, r, one), r); /* r + r (1 - d r) */
+    const __mmask16 negative = _mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_LT_OQ);
+    return _mm512_mul_ps(_mm512_mask_mul_ps(x, negative, x, u), r);
+}
+
+static inline __m512 activate32(__m512 v, const int act) {
+    if (act == ACT_SILU) return silu32(v);
+    if (act == ACT_RELU) return _mm512_max_ps(_mm512_setzero_ps(), v); /* NaN (the second operand) stays NaN */
+    return v;
+}
+
+/* The register block: TILE_ROWS rows x up to PANEL_VECTORS x 16 columns, 24 accumulators (of 32 zmm
+ * registers; 4 more hold a k-row of weights, 1 the broadcast input). */
+enum { TILE_ROWS = 6, PANEL_VECTORS = 4, PANEL = 16 * PANEL_VECTORS, STRIP_ROWS = 48 };
+
+/*
+ * o[r, :16 nv] = act(bias + sum_k a[r, k] w[k, :16 nv]) for the first `valid` (<= TILE_ROWS) rows
+ * of a (rows lda apart; missing rows read the last valid one and are not stored), w a panel of k
+ * rows of 16 nv weights, o rows ldo apart. nv and act constant at each call site.
+ */
+static inline __attribute__((always_inline)) void tile32(const float *a, int64_t lda, int valid, const float *w,
+                                                         int64_t k, const float *bias, float *o, int64_t ldo,
+                                                         const int act, const int nv) {
+    const float *row[TILE_ROWS];
+#pragma GCC unroll 8
+    for (int r = 0; r < TILE_ROWS; r++) row[r] = a + (r < valid ? r : valid - 1) * lda;
+    __m512 acc[TILE_ROWS][PANEL_VECTORS];
+#pragma GCC unroll 8
+    for (int v = 0; v < nv; v++) {
+        const __m512 b = _mm512_loadu_ps(bias + 16 * v);
+#pragma GCC unroll 8
+        for (int r = 0; r < TILE_ROWS; r++) acc[r][v] = b;
+    }
+    const int64_t pw = 16 * nv;
+    for (int64_t kk = 0; kk < k; kk++) {
+        __m512 wk[PANEL_VECTORS];
+#pragma GCC unroll 8
+        for (int v = 0; v < nv; v++) wk[v] = _mm512_loadu_ps(w + kk * pw + 16 * v);
+#pragma GCC unroll 8
+        for (int r = 0; r < TILE_ROWS; r++) {
+            const __m512 x = _mm512_set1_ps(row[r][kk]);
+#pragma GCC unroll 8
+            for (int v = 0; v < nv; v++) acc[r][v] = _mm512_fmadd_ps(x, wk[v], acc[r][v]);
+        }
+    }
+#pragma GCC unroll 8
+    for (int r = 0; r < TILE_ROWS; r++) {
+        if (r >= valid) break;
+#pragma GCC unroll 8
+        for (int v = 0; v < nv; v++) _mm512_storeu_ps(o + r * ldo + 16 * v, activate32(acc[r][v], act));
+    }
+}
+
+#define TILE32_FOR(ACT)                                                                   \
+    switch (nv) {                                                                         \
+    case 4: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 4); break;                     \
+    case 3: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 3); break;                     \
+    case 2: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 2); break;                     \
+    default: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 1); break;                    \
+    }
+
+static void tile32_any(const float *a, int64_t lda, int valid, const float *w, int64_t k, const float *bias, float *o,
+                       int64_t ldo, int act, int nv) {
+    if (act == ACT_SILU) { TILE32_FOR(ACT_SILU) }
+    else if (act == ACT_RELU) { TILE32_FOR(ACT_RELU) }
+    else { TILE32_FOR(ACT_NONE) }
+}
+
+/* Member weights in panels: a (k, n) layer (n a multiple of 16) as column panels of PANEL columns
+ * (the last one narrower), each k rows of its columns, one after another: the panel at column c0
+ * starts at c0 * k. fp32_panel_offset is that rule, for the Python packer's tests. */
+int64_t mbx_fp32_panel_width(void) { return PANEL; }
+
+/* `valid` rows of a (lda apart) through one member's layer (w: panels of a (k, n) weight; bias: n)
+ * into o (rows ldo apart), all n (a multiple of 16) columns. */
+static void strip_layer32(const float *a, int64_t lda, int valid, int64_t k, const float *w, int64_t n,
+                          const float *bias, int act, float *o, int64_t ldo) {
+    for (int64_t c0 = 0; c0 < n; c0 += PANEL) {
+        const int nv = (int)((n - c0) / 16 < PANEL_VECTORS ? (n - c0) / 16 : PANEL_VECTORS);
+        for (int r0 = 0; r0 < valid; r0 += TILE_ROWS) {
+            const int rows = valid - r0 < TILE_ROWS ? valid - r0 : TILE_ROWS;
+            tile32_any(a + r0 * lda, lda, rows, w + c0 * k, k, bias + c0, o + r0 * ldo + c0, ldo, act, nv);
+        }
+    }
+}
+
+/*
+ * The ensemble's fp32 forward for all members (or a subset), depth first: each member's rows, 48 at a
+ * time, through every hidden layer and the head before the next 48.
+ *   x: (batch, rows, k[0]) fp32, rows k[0] apart; member b at x + b * x_batch_stride (0: one input for all)
+ *   packed[l], bias[l]: layer l's weights (panels, see above; member b at packed[l] + b * k[l] * n[l]) and
+ *     biases (member b at bias[l] + b * n[l]), n[l] a multiple of 16 (zero weights and biases past the real
+ *     columns); layers hidden layers, then the head (packed[layers])
+ *   k[l]: the real inputs of layer l (l > 0: the previous layer's real width; its padding columns are
+ *     never read); n[l]: its padded width
+ *   mean, logvar: the head's columns [0, out_size) and [out_size, 2 out_size), (batch, rows, out_size)
+ *     each, rows out_size apart, member b at b * out_member_stride (row chunks of a bigger array)
+ * Returns -1 when out of memory (nothing written), 0 otherwise.
+ */
+int mbx_fp32_forward(const float *x, int64_t x_batch_stride, int64_t batch, int64_t rows, int64_t layers,
+                     const float *const *packed, const float *const *bias, const int64_t *k, const int64_t *n,
+                     int act, int threads, float *mean, float *logvar, int64_t out_size, int64_t out_member_stride) {
+    const int64_t strips = (rows + STRIP_ROWS - 1) / STRIP_ROWS, items = batch * strips;
+    int64_t widest = 16;
+    for (int64_t l = 0; l <= layers; l++) widest = n[l] > widest ? n[l] : widest;
+    const size_t buffer_floats = (size_t)STRIP_ROWS * (size_t)widest;
+    int failed = 0;
+#pragma omp parallel num_threads(threads)
+    {
+        /* two strip buffers for the hidden layers (one read, one written), a third for the head */
+        float *buffers = (float *)aligned_alloc(64, 3 * buffer_floats * sizeof(float));
+        if (!buffers) {
+#pragma omp atomic write
+            failed = 1;
+        }
+#pragma omp barrier
+        if (!failed) {
+#pragma omp for schedule(static)
+            for (int64_t item = 0; item < items; item++) {
+                const int64_t b = item / strips, row0 = (item % strips) * STRIP_ROWS;
+                const int valid = (int)(rows - row0 < STRIP_ROWS ? rows - row0 : STRIP_ROWS);
+                const float *a = x + b * x_batch_stride + row0 * k[0];
+                int64_t lda = k[0];
+                for (int64_t l = 0; l <= layers; l++) {
+                    float *o = buffers + (l < layers ? (size_t)(l % 2) : 2u) * buffer_floats;
+                    strip_layer32(a, lda, valid, k[l], packed[l] + b * k[l] * n[l], n[l], bias[l] + b * n[l],
+                                  l < layers ? act : ACT_NONE, o, n[l]);
+                    a = o, lda = n[l];
+                }
+                float *m = mean + b * out_member_stride + row0 * out_size;
+                float *lv = logvar + b * out_member_stride + row0 * out_size;
+                for (int r = 0; r < valid; r++) {
+                    memcpy(m + r * out_size, a + r * lda, (size_t)out_size * sizeof(float));
+                    memcpy(lv + r * out_size, a + r * lda + out_size, (size_t)out_size * sizeof(float));
+                }
+            }
+        }
+        free(buffers);
+    }
+    return failed ? -1 : 0;
+}

@@ -1,0 +1,261 @@
+"""The native fp32 forward (kernels.fp32_forward, avx512_planning.c) and fp32 planning on it.
+
+The kernel tests run where the AVX-512 library builds (a Linux x86 CPU with AVX-512 F/BW/VL/DQ
+and a C compiler) and are skipped elsewhere; the fallback tests run everywhere.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mbexplore.models import kernels
+from mbexplore.models.dynamics import DynamicsModel
+from mbexplore.models.ensemble import GaussianEnsemble, NativeFp32Ensemble
+
+STATUS = kernels.native_status()
+needs_native = pytest.mark.skipif(not STATUS.available, reason=f"AVX-512 library unavailable here: {STATUS.reason}")
+
+
+def _ensemble(in_size: int, out_size: int, hidden: int, layers: int, seed: int, activation: str = "silu",
+              members: int = 5) -> GaussianEnsemble:
+    """Weights with biases that matter (the initialization leaves them zero)."""
+    gen = torch.Generator().manual_seed(seed)
+    ensemble = GaussianEnsemble(in_size, out_size, ensemble_size=members, hidden_size=hidden,
+                                num_hidden_layers=layers, activation=activation, generator=gen)
+    with torch.no_grad():
+        for layer in [*ensemble.hidden, ensemble.head]:
+            layer.weight.mul_(2.0)
+            layer.bias.normal_(std=0.3, generator=gen)
+    return ensemble
+
+
+def _native_inputs(ensemble: GaussianEnsemble):
+    layers = [*ensemble.hidden, ensemble.head]
+    packed = [kernels.pack_fp32_weight(layer.weight, layer.bias) for layer in layers]
+    return [w for w, _ in packed], [b for _, b in packed], [layer.weight.shape[-1] for layer in layers]
+
+
+def test_pack_fp32_weight_cuts_column_panels():
+    gen = torch.Generator().manual_seed(0)
+    weight, bias = torch.randn(2, 7, 200, generator=gen), torch.randn(2, 1, 200, generator=gen)
+    packed, padded_bias = kernels.pack_fp32_weight(weight, bias)
+    assert packed.shape == (2, 7 * 208) and padded_bias.shape == (2, 208)
+    # columns 0-63, 64-127, 128-191 in full panels, then 192-207 (192-199 real) in a 16-wide one
+    for b, k, col in ((1, 3, 5), (0, 6, 70), (1, 0, 130), (1, 4, 199)):
+        c0 = col // kernels.FP32_PANEL * kernels.FP32_PANEL
+        width = min(kernels.FP32_PANEL, 208 - c0)
+        assert packed[b, c0 * 7 + k * width + col - c0].item() == weight[b, k, col].item()
+    last = packed[:, 192 * 7:].view(2, 7, 16)
+    assert torch.all(last[:, :, 8:] == 0) and torch.equal(last[:, :, :8], weight[:, :, 192:])
+    assert torch.equal(padded_bias[:, :200], bias[:, 0]) and torch.all(padded_bias[:, 200:] == 0)
+
+
+@needs_native
+@pytest.mark.parametrize("in_size,hidden,layers,out_size,rows,activation,broadcast", [
+    (5, 200, 4, 4, 1403, "silu", False),    # the cart-pole planner: 1,403 rows end in a short strip and tile
+    (24, 200, 4, 18, 101, "silu", True),    # half-cheetah's head (36 -> 48 columns); one input for all
+    (7, 40, 2, 3, 5, "relu", False),         # fewer rows than a tile; a 48-column hidden layer
+    (1, 16, 1, 1, 49, "silu", False),        # one input, one 16-column hidden layer, a 2-column head
+])
+def test_forward_equals_the_ensembles_fp32_forward(in_size, hidden, layers, out_size, rows, activation, broadcast):
+    ensemble = _ensemble(in_size, out_size, hidden, layers, seed=rows, activation=activation)
+    x = torch.randn(1 if broadcast else 5, rows, in_size, generator=torch.Generator().manual_seed(1))
+    x = x.expand(5, -1, -1) if broadcast else x
+    weights, biases, widths = _native_inputs(ensemble)
+    with torch.inference_mode():
+        want_mean, want_logvar = ensemble.forward_unclamped(x.contiguous())
+        mean, logvar = kernels.fp32_forward(x, weights, biases, widths, activation, out_size)
+    assert mean.shape == logvar.shape == (5, rows, out_size)
+    scale = max(want_mean.abs().max().item(), want_logvar.abs().max().item())
+    torch.testing.assert_close(mean, want_mean, rtol=0, atol=3e-6 * scale)
+    torch.testing.assert_close(logvar, want_logvar, rtol=0, atol=3e-6 * scale)
+    assert not torch.equal(mean[0], mean[1])  # each member its own weights
+
+
+@needs_native
+def test_forward_does_not_depend_on_the_thread_count():
+    ensemble = _ensemble(5, 4, 200, 3, seed=3)
+    x = torch.randn(5, 777, 5, generator=torch.Generator().manual_seed(2))
+    weights, biases, widths = _native_inputs(ensemble)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = kernels.fp32_forward(x, weights, biases, widths, "silu", 4)
+        torch.set_num_threads(max(2, threads))
+        many = kernels.fp32_forward(x, weights, biases, widths, "silu", 4)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one[0], many[0]) and torch.equal(one[1], many[1])
+
+
+def _silu_through_the_kernel(values: torch.Tensor) -> torch.Tensor:
+    """SiLU of each value, by a one-hidden-layer ensemble of identities: the hidden layer is
+    silu(x I + 0), the head passes it through (x I + 0, exact). values: (N, 16) -> (N, 16)."""
+    ensemble = GaussianEnsemble(16, 8, ensemble_size=1, hidden_size=16, num_hidden_layers=1)
+    with torch.no_grad():
+        for layer in (ensemble.hidden[0], ensemble.head):
+            layer.weight.copy_(torch.eye(16).unsqueeze(0))
+            layer.bias.zero_()
+    weights, biases, widths = _native_inputs(ensemble)
+    mean, logvar = kernels.fp32_forward(values.unsqueeze(0), weights, biases, widths, "silu", 8)
+    return torch.cat([mean[0], logvar[0]], dim=1)
+
+
+@needs_native
+def test_silu_is_within_two_ulp_of_the_exact_value_over_its_range():
+    """Where exp(-|x|) is a normal fp32 (|x| <= 87): within 2 units in the last place of the exact
+    SiLU (measured 1.74; torch's fp32 SiLU 1.16); beyond, where fp32 itself has fewer bits, within
+    1e-42 (torch's fp32 SiLU is off by up to 1e-38 there)."""
+    gen = torch.Generator().manual_seed(4)
+    values = torch.cat([torch.linspace(-110.0, 110.0, 16 * 4000), torch.randn(16 * 4000, generator=gen) * 4,
+                        torch.tensor([0.0, -0.0, 1e-30, -1e-30, 88.0, -88.0, -87.0, 30.0] * 2)]).view(-1, 16)
+    got = _silu_through_the_kernel(values).double()
+    exact = F.silu(values.double())
+    inside = (values.abs() <= 87) & (exact.abs() >= torch.finfo(torch.float32).tiny)
+    ulps = (got - exact).abs() / (torch.finfo(torch.float32).eps * exact.abs().clamp_min(1e-300))
+    assert ulps[inside].max().item() <= 2.0, ulps[inside].max().item()
+    assert (got - exact)[~inside].abs().max().item() <= 1e-42
+    assert torch.equal(got[values == 0], exact[values == 0])
+
+
+@needs_native
+def test_nan_stays_nan_and_stays_in_its_row():
+    values = torch.randn(48, 16, generator=torch.Generator().manual_seed(5))
+    values[7, 3] = float("nan")
+    out = _silu_through_the_kernel(values)
+    assert torch.isnan(out[7, 3])
+    others = torch.ones(48, dtype=torch.bool)
+    others[7] = False
+    assert torch.isfinite(out[others]).all()
+
+
+@needs_native
+def test_forward_writes_into_row_chunks_of_one_array():
+    """outputs=: the exploration planner's chunks write their rows of one (B, N, O) array."""
+    ensemble = _ensemble(5, 4, 64, 2, seed=6)
+    x = torch.randn(5, 300, 5, generator=torch.Generator().manual_seed(6))
+    weights, biases, widths = _native_inputs(ensemble)
+    whole = kernels.fp32_forward(x, weights, biases, widths, "silu", 4)
+    mean, logvar = torch.full((5, 300, 4), float("nan")), torch.full((5, 300, 4), float("nan"))
+    for rows in (slice(0, 128), slice(128, 300)):
+        kernels.fp32_forward(x[:, rows].contiguous(), weights, biases, widths, "silu", 4, out=(mean[:, rows], logvar[:, rows]))
+    assert torch.equal(mean, whole[0]) and torch.equal(logvar, whole[1])
+
+
+@needs_native
+def test_forward_refuses_what_it_cannot_take():
+    ensemble = _ensemble(5, 4, 64, 2, seed=7)
+    weights, biases, widths = _native_inputs(ensemble)
+    x = torch.randn(5, 10, 5)
+    with pytest.raises(ValueError, match="fp32 CPU"):
+        kernels.fp32_forward(x.double(), weights, biases, widths, "silu", 4)
+    with pytest.raises(ValueError, match="contiguous per member"):
+        kernels.fp32_forward(torch.randn(5, 5, 10).transpose(1, 2), weights, biases, widths, "silu", 4)
+    with pytest.raises(ValueError, match="pack_fp32_weight"):
+        kernels.fp32_forward(torch.randn(5, 10, 6), weights, biases, widths, "silu", 4)  # 6 inputs, weights for 5
+    with pytest.raises(ValueError, match="pack_fp32_weight"):
+        kernels.fp32_forward(x[:3], weights, biases, widths, "silu", 4)  # weights of 5 members
+    with pytest.raises(ValueError, match="2 x out_size"):
+        kernels.fp32_forward(x, weights, biases, widths, "silu", 3)
+    with pytest.raises(ValueError, match="one entry per layer"):
+        kernels.fp32_forward(x, weights[:-1], biases, widths, "silu", 4)
+
+
+@needs_native
+def test_gather_fp32_equals_the_torch_path_bit_for_bit():
+    gen = torch.Generator().manual_seed(8)
+    obs_dim, action_dim = 4, 1
+    model = DynamicsModel(GaussianEnsemble(obs_dim + action_dim, obs_dim, hidden_size=32, num_hidden_layers=2),
+                          obs_dim, action_dim, lambda o: o)
+    model.normalizer.fit(torch.randn(300, obs_dim + action_dim, generator=gen) * 2 + 0.5)
+    raw = torch.randn(701, obs_dim + action_dim, generator=gen)
+    dealing = model.draw_assignment(701, gen)  # 705 slots: 4 padding rows
+    got = kernels.gather_model_input_fp32(raw, model.normalizer.mean, model.normalizer.std, dealing)
+    x = model.normalizer.normalize(raw)
+    want = torch.cat([x, x.new_zeros(dealing.numel() - 701, x.shape[1])]).index_select(0, dealing)
+    assert torch.equal(got, want)
+    with pytest.raises(ValueError, match="slots in"):
+        kernels.gather_model_input_fp32(raw, model.normalizer.mean, model.normalizer.std, dealing + 10)
+
+
+def _model(propagation: str = "random_model", num_elites: int | None = None) -> DynamicsModel:
+    gen = torch.Generator().manual_seed(9)
+    obs_dim, action_dim = 6, 2
+    model = DynamicsModel(_ensemble(obs_dim + action_dim, obs_dim, 64, 2, seed=9), obs_dim, action_dim, lambda o: o,
+                          no_delta_dims=(1,), num_elites=num_elites, propagation=propagation)
+    if num_elites == 3:
+        model.elites = torch.tensor([4, 0, 2])
+    model.normalizer.fit(torch.randn(500, obs_dim + action_dim, generator=gen) * 3 + 1)
+    model.weights_changed()
+    return model
+
+
+@needs_native
+def test_fp32_planning_runs_the_native_copy_unless_asked_for_torch():
+    model = _model()
+    assert isinstance(model._planning_ensemble, NativeFp32Ensemble)
+    model.set_planning_dtype(torch.float32, kernel="torch")
+    assert model._planning_ensemble is model.ensemble
+    model.set_planning_dtype(torch.float32, kernel="auto")
+    model.double()  # fp64 weights: the native forward would change what is computed
+    assert model._planning_ensemble is model.ensemble
+
+
+@needs_native
+@pytest.mark.parametrize("num_elites,propagation", [(None, "random_model"), (3, "random_model"), (None, "fixed_model")])
+def test_native_fp32_step_matches_torchs_layers(num_elites, propagation):
+    """A dealt model step (and an all-member one with the disagreement) natively against the same
+    model with planner.kernel=torch: the same random draws, values equal to fp32 rounding."""
+    native_model = _model(propagation, num_elites)
+    torch_model = copy.deepcopy(native_model)
+    torch_model.set_planning_dtype(torch.float32, kernel="torch")
+    gen = torch.Generator().manual_seed(10)
+    obs, action = torch.randn(701, 6, generator=gen), torch.rand(701, 2, generator=gen) * 2 - 1
+    fixed = native_model.draw_assignment(701, gen) if propagation == "fixed_model" else None
+    assert native_model._kernel_deals(obs, action)
+    with torch.inference_mode():
+        for with_disagreement in (False, True):
+            native, native_var = native_model.step(obs, action, torch.Generator().manual_seed(3), fixed, with_disagreement)
+            via_torch, torch_var = torch_model.step(obs, action, torch.Generator().manual_seed(3), fixed, with_disagreement)
+            torch.testing.assert_close(native, via_torch, rtol=1e-5, atol=1e-5)
+            if with_disagreement:
+                torch.testing.assert_close(native_var, torch_var, rtol=1e-4, atol=1e-7)
+            assert not torch.equal(native[:, 1], obs[:, 1])  # a no-delta dim is predicted, not added to
+
+
+@needs_native
+def test_a_copy_made_where_the_library_is_missing_runs_the_ensemble(monkeypatch):
+    model = _model()
+    native = model._planning_ensemble
+    x = torch.randn(5, 100, 8, generator=torch.Generator().manual_seed(11))
+    with torch.inference_mode():
+        want = native(x)
+        monkeypatch.setattr(kernels, "native_status", lambda: kernels.KernelStatus(False, "pretended"))
+        fallback = copy.deepcopy(native)
+        assert not fallback.native_forward
+        got = fallback(x)
+        exact = model.ensemble(x)
+    assert torch.equal(got[0], exact[0]) and torch.equal(got[1], exact[1])
+    torch.testing.assert_close(got[0], want[0], rtol=0, atol=1e-5)
+
+
+def test_no_native_copy_where_the_library_is_missing(monkeypatch):
+    """Runs on any machine: where the library is unavailable fp32 planning is torch's ensemble."""
+    monkeypatch.setattr(kernels, "native_status", lambda: kernels.KernelStatus(False, "pretended", None, False))
+    model = _model()
+    assert model._planning_ensemble is model.ensemble
+    assert not NativeFp32Ensemble.supports(model.ensemble)
+    with pytest.raises(ValueError, match="pretended"):
+        NativeFp32Ensemble(model.ensemble)
+
+
+def test_a_cpu_without_avx512_is_reported_not_raised(monkeypatch):
+    monkeypatch.setattr(kernels.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(kernels.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(kernels, "cpu_flags", lambda: {"avx2", "fma"})
+    status = kernels._load_native()
+    assert not status.available and not status.cpu_supported and "avx512f" in status.reason
