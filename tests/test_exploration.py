@@ -400,7 +400,8 @@ def test_resume_state_is_saved_after_every_training(tmp_path):
 def _count_member_evaluations(model, monkeypatch) -> list[int]:
     """Patch the ensemble's forward (every planning forward goes through it) to record
     member x row evaluations per call."""
-    assert not model._planning_copy  # fp32: planning runs self.ensemble itself
+    model.set_planning_dtype(torch.float32, kernel="torch")  # planning runs self.ensemble itself
+    assert model._planning_ensemble is model.ensemble
     counts: list[int] = []
     forward = model.ensemble.forward_unclamped
 

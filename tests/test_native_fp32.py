@@ -259,3 +259,44 @@ def test_a_cpu_without_avx512_is_reported_not_raised(monkeypatch):
     monkeypatch.setattr(kernels, "cpu_flags", lambda: {"avx2", "fma"})
     status = kernels._load_native()
     assert not status.available and not status.cpu_supported and "avx512f" in status.reason
+
+
+@needs_native
+def test_the_planning_copy_follows_weights_changed_in_place_and_a_fresh_model_uses_it():
+    gen = torch.Generator().manual_seed(12)
+    model = DynamicsModel(_ensemble(8, 6, 64, 2, seed=12), 6, 2, lambda o: o)  # no weights_changed() called
+    model.normalizer.fit(torch.randn(200, 8, generator=gen))
+    assert isinstance(model._planning_ensemble, NativeFp32Ensemble)
+    obs, action = torch.randn(300, 6, generator=gen), torch.rand(300, 2, generator=gen)
+    with torch.inference_mode():
+        before, _ = model.step(obs, action, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        model.ensemble.head.bias.add_(0.5)  # in place: the version counter moves
+        model.ensemble.load_state_dict(model.ensemble.state_dict())  # a direct load does too
+    reference = copy.deepcopy(model)
+    reference.set_planning_dtype(torch.float32, kernel="torch")
+    with torch.inference_mode():
+        after, _ = model.step(obs, action, torch.Generator().manual_seed(1))
+        want, _ = reference.step(obs, action, torch.Generator().manual_seed(1))
+    assert (after - before).abs().max().item() > 0.1
+    torch.testing.assert_close(after, want, rtol=1e-5, atol=1e-5)
+
+
+@needs_native
+def test_an_int32_dealing_takes_the_native_step_too():
+    model = _model("fixed_model")
+    gen = torch.Generator().manual_seed(13)
+    obs, action = torch.randn(12, 6, generator=gen), torch.rand(12, 2, generator=gen)
+    dealing = model.draw_assignment(12, gen)
+    with torch.inference_mode():
+        as_int64, _ = model.step(obs, action, torch.Generator().manual_seed(2), assignment=dealing)
+        as_int32, _ = model.step(obs, action, torch.Generator().manual_seed(2), assignment=dealing.int())
+    assert torch.equal(as_int64, as_int32)
+
+
+def test_an_activation_the_kernel_lacks_plans_with_torch_and_says_nothing(recwarn):
+    from mbexplore.models.ensemble import KernelFallbackWarning
+
+    model = DynamicsModel(_ensemble(8, 6, 32, 2, seed=14, activation="tanh"), 6, 2, lambda o: o)
+    assert model._planning_ensemble is model.ensemble
+    assert not [w for w in recwarn if w.category is KernelFallbackWarning]

@@ -161,7 +161,7 @@ class PlannerConfig(_Section):
         "fp32", description="dtype of the model forward in planning; states and returns stay fp32"
     )
     kernel: Literal["auto", "torch"] = Field(
-        "auto", description="bf16 on a CPU with AMX: auto = the whole forward (and PETS's model step around it) in the fused native kernel where it builds, torch = never"
+        "auto", description="CPU planning: auto = the whole forward (and PETS's model step around it) in a fused native kernel where it builds (bf16 on AMX, fp32 on AVX-512), torch = never"
     )
 
 

@@ -88,13 +88,18 @@ class DynamicsModel(nn.Module):
         self.register_buffer("delta_mask", delta_mask)
         n_elites = ensemble.ensemble_size if num_elites is None else num_elites
         self.register_buffer("elites", torch.arange(n_elites))
-        # Planning may run on a reduced-precision copy of the weights (bf16 on
+        # Planning may run on a copy of the weights: reduced precision (bf16 on
         # CPUs with AMX/AVX512-BF16 and on GPUs), with the biases folded into
-        # the matmuls (FoldedBiasEnsemble); states and returns stay fp32. The
-        # copy is not a submodule, so it is neither trained nor checkpointed.
+        # the matmuls (FoldedBiasEnsemble), or fp32 in the native AVX-512 layout
+        # (NativeFp32Ensemble); states and returns stay fp32. The copy is not a
+        # submodule, so it is neither trained nor checkpointed; it is built when
+        # planning first asks for it and again whenever the weights have changed
+        # since (see _planning_ensemble).
         self.planning_dtype = torch.float32
         self.planning_kernel = "auto"
         self._planning_copy: list[FoldedBiasEnsemble | NativeFp32Ensemble] = []
+        self._planning_copy_key: tuple | None = None  # the weights' storage and versions the copy was made from
+        self._planning_params: list[torch.Tensor] = []  # the ensemble's parameters then
         self._planning_workspace = ForwardWorkspace()
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
         self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
@@ -116,20 +121,36 @@ class DynamicsModel(nn.Module):
         self.weights_changed()
 
     def weights_changed(self) -> None:
-        """Refresh the reduced-precision planning copy (and the ensemble's cached weights for
-        row blocks); called after every training and load."""
+        """Drop the planning copy (rebuilt from the current weights when planning next asks for
+        it) and the ensemble's cached weights for row blocks; called after every training and load.
+        Changes that bump the parameters' version counters (in-place updates, a direct
+        ``ensemble.load_state_dict``) are noticed without it; PyTorch's fused optimizers do not
+        bump them, so after training with one, call this."""
         self.ensemble.clear_inference_cache()
         self._planning_copy.clear()
-        if self.planning_dtype != torch.float32:
-            with torch.no_grad():
+        self._planning_copy_key = None
+        self._planning_params = []
+
+    def _weights_key(self) -> tuple:
+        """The parameters' storage and version counters (a new dtype or kernel goes through
+        set_planning_dtype, new parameter tensors through _apply or a load, both weights_changed)."""
+        # Inference tensors (a model made under inference_mode) keep no version counter.
+        return tuple((p.data_ptr(), -1 if p.is_inference() else p._version) for p in self._planning_params)
+
+    def _build_planning_copy(self) -> None:
+        self._planning_copy.clear()
+        # Normal tensors even when first asked for inside the planner's inference mode.
+        with torch.inference_mode(False), torch.no_grad():
+            if self.planning_dtype != torch.float32:
                 self._planning_copy.append(FoldedBiasEnsemble(self.ensemble, self.planning_dtype, self.planning_kernel))
-        elif self.planning_kernel == "auto" and self.ensemble.head.weight.device.type == "cpu":
-            # fp32 on a CPU: the native AVX-512 forward where it builds (NativeFp32Ensemble)
-            if NativeFp32Ensemble.supports(self.ensemble):
-                self._planning_copy.append(NativeFp32Ensemble(self.ensemble))
-            elif self.ensemble.head.weight.dtype == torch.float32:
-                _warn_kernel_fallback(kernels.native_status(), "AVX-512, but the native fp32 forward",
-                                      "1.2-1.4x")
+            elif (self.planning_kernel == "auto" and isinstance(self.ensemble, GaussianEnsemble)
+                  and self.ensemble.head.weight.device.type == "cpu" and self.ensemble.head.weight.dtype == torch.float32):
+                # fp32 on a CPU: the native AVX-512 forward where it builds (NativeFp32Ensemble)
+                if NativeFp32Ensemble.supports(self.ensemble):
+                    self._planning_copy.append(NativeFp32Ensemble(self.ensemble))
+                elif NativeFp32Ensemble.supports_activation(self.ensemble):
+                    _warn_kernel_fallback(kernels.native_status(), "AVX-512, but the native fp32 forward",
+                                          "1.2-1.4x")
 
     def _apply(self, fn, recurse: bool = True):
         # .to(device), .cuda(), .double(), ... move or cast the ensemble; the planning
@@ -140,7 +161,13 @@ class DynamicsModel(nn.Module):
 
     @property
     def _planning_ensemble(self) -> GaussianEnsemble | FoldedBiasEnsemble | NativeFp32Ensemble:
-        """What planning runs: the reduced-precision copy, the native fp32 copy, or the fp32 ensemble itself."""
+        """What planning runs: the reduced-precision copy, the native fp32 copy, or the fp32 ensemble
+        itself; the copy (re)built first when the weights are not those it was made from (their
+        storage or version counter changed; ~3 us to check)."""
+        if self._planning_copy_key is None or self._weights_key() != self._planning_copy_key:
+            self._planning_params = list(self.ensemble.parameters())
+            self._build_planning_copy()
+            self._planning_copy_key = self._weights_key()
         return self._planning_copy[0] if self._planning_copy else self.ensemble
 
     def _plan_forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -372,6 +399,7 @@ class DynamicsModel(nn.Module):
         order as the torch branch; the same values but for exp's last bits. (N, O) -> (N, O)."""
         ensemble = self._planning_ensemble
         n, padded = obs.shape[0], assignment.numel()
+        assignment = assignment.long()  # the torch branch takes int32 dealings too
         h = ensemble.gather_input(self.raw_input(obs, action), self.normalizer.mean, self.normalizer.std, assignment)
         mean, raw_logvar = ensemble.kernel_forward_padded(h.view(self.num_elites, padded // self.num_elites, -1),
                                                           self._elite_members())

@@ -344,7 +344,8 @@ class GaussianEnsemble(nn.Module):
 
 
 class KernelFallbackWarning(MbexploreWarning):
-    """``planner.kernel=auto`` on a CPU made for the AMX layer, which could not be built or run here."""
+    """``planner.kernel=auto`` on a CPU made for a native kernel (the AMX bf16 forward, the AVX-512
+    fp32 one), which could not be built or run here."""
 
 
 _KERNEL_FALLBACK_WARNED = False
@@ -601,17 +602,23 @@ class NativeFp32Ensemble:
     :meth:`forward_unclamped` (``outputs=``), :meth:`kernel_forward_padded`,
     :meth:`gather_input`, :meth:`clamp_logvar` (the native clamp), :attr:`kernel_logvar_bounds`.
     A copy unpickled where the library cannot run forwards to the ensemble it was made from.
+    Inference only, as the bf16 copy: its outputs never carry gradients.
     """
 
     uses_amx_kernel = False
 
     @staticmethod
+    def supports_activation(ensemble: GaussianEnsemble) -> bool:
+        """Whether the kernel has this ensemble's activation (SiLU, ReLU)."""
+        activation = next((name for name, cls in ACTIVATIONS.items() if type(ensemble.activation) is cls), None)
+        return activation in kernels.ACTIVATION_CODES
+
+    @staticmethod
     def supports(ensemble: GaussianEnsemble) -> bool:
         """Whether the native fp32 forward can run this ensemble here (fp32 CPU weights, an activation
         the kernel has, the library built)."""
-        activation = next((name for name, cls in ACTIVATIONS.items() if type(ensemble.activation) is cls), None)
         return (ensemble.head.weight.device.type == "cpu" and ensemble.head.weight.dtype == torch.float32
-                and activation in kernels.ACTIVATION_CODES and kernels.native_status().available)
+                and NativeFp32Ensemble.supports_activation(ensemble) and kernels.native_status().available)
 
     def __init__(self, ensemble: GaussianEnsemble):
         if not self.supports(ensemble):

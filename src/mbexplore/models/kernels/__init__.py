@@ -49,7 +49,8 @@ elementwise ops do); the fused multiply-adds the kernel wants are written as suc
 NATIVE_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512dq")
 
 SOURCE = Path(__file__).with_name("amx_bf16_layer.c")
-CFLAGS = (*NATIVE_CFLAGS[:-1], "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
+CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-fopenmp", "-ffp-contract=off", "-mavx512f", "-mavx512bw",
+          "-mavx512vl", "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
 
 REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")
 FP32_PANEL = 64  # PANEL in avx512_planning.c: the column panels of fp32_forward's packed weights
@@ -407,7 +408,7 @@ def gather_model_input_fp32(raw: torch.Tensor, mean: torch.Tensor, std: torch.Te
     ``(raw[p] - mean) / std`` for ``p = assignment[j]``, zeros for a padding slot; no ones column
     (the fp32 forward adds its biases itself)."""
     _need_native()
-    raw, mean, std, assignment = _gather_inputs(raw, mean, std, assignment, raw.shape[-1])
+    raw, mean, std, assignment = _gather_inputs(raw, mean, std, assignment, raw.shape[-1] if raw.dim() else 0)
     rows, in_size = raw.shape
     out = torch.empty(assignment.numel(), in_size, dtype=torch.float32)
     code = _native.mbx_gather_input_f32(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),

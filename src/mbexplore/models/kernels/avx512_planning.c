@@ -308,7 +308,7 @@ static void tile32_any(const float *a, int64_t lda, int valid, const float *w, i
 
 /* Member weights in panels: a (k, n) layer (n a multiple of 16) as column panels of PANEL columns
  * (the last one narrower), each k rows of its columns, one after another: the panel at column c0
- * starts at c0 * k. fp32_panel_offset is that rule, for the Python packer's tests. */
+ * starts at c0 * k (kernels.pack_fp32_weight; the loader checks that both sides agree on PANEL). */
 int64_t mbx_fp32_panel_width(void) { return PANEL; }
 
 /* `valid` rows of a (lda apart) through one member's layer (w: panels of a (k, n) weight; bias: n)
