@@ -44,7 +44,7 @@ def test_pack_fp32_weight_cuts_column_panels():
     weight, bias = torch.randn(2, 7, 200, generator=gen), torch.randn(2, 1, 200, generator=gen)
     packed, padded_bias = kernels.pack_fp32_weight(weight, bias)
     assert packed.shape == (2, 7 * 208) and padded_bias.shape == (2, 208)
-    # columns 0-63, 64-127, 128-191 in full panels, then 192-207 (192-199 real) in a 16-wide one
+    # columns 0-191 in full 48-wide panels, then 192-207 (192-199 real) in a 16-wide one
     for b, k, col in ((1, 3, 5), (0, 6, 70), (1, 0, 130), (1, 4, 199)):
         c0 = col // kernels.FP32_PANEL * kernels.FP32_PANEL
         width = min(kernels.FP32_PANEL, 208 - c0)
@@ -60,6 +60,7 @@ def test_pack_fp32_weight_cuts_column_panels():
     (24, 200, 4, 18, 101, "silu", True),    # half-cheetah's head (36 -> 48 columns); one input for all
     (7, 40, 2, 3, 5, "relu", False),         # fewer rows than a tile; a 48-column hidden layer
     (1, 16, 1, 1, 49, "silu", False),        # one input, one 16-column hidden layer, a 2-column head
+    (3, 72, 3, 13, 97, "silu", False),       # 80 columns: a full panel and a 32-wide one; a 26-column head
 ])
 def test_forward_equals_the_ensembles_fp32_forward(in_size, hidden, layers, out_size, rows, activation, broadcast):
     ensemble = _ensemble(in_size, out_size, hidden, layers, seed=rows, activation=activation)
@@ -108,7 +109,7 @@ def _silu_through_the_kernel(values: torch.Tensor) -> torch.Tensor:
 @needs_native
 def test_silu_is_within_two_ulp_of_the_exact_value_over_its_range():
     """Where exp(-|x|) is a normal fp32 (|x| <= 87): within 2 units in the last place of the exact
-    SiLU (measured 1.74; torch's fp32 SiLU 1.16); beyond, where fp32 itself has fewer bits, within
+    SiLU (measured 1.72; torch's fp32 SiLU 1.16); beyond, where fp32 itself has fewer bits, within
     1e-42 (torch's fp32 SiLU is off by up to 1e-38 there)."""
     gen = torch.Generator().manual_seed(4)
     values = torch.cat([torch.linspace(-110.0, 110.0, 16 * 4000), torch.randn(16 * 4000, generator=gen) * 4,

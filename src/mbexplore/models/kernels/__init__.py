@@ -53,7 +53,7 @@ CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-fopenmp", "-ffp-contract=of
           "-mavx512vl", "-mavx512bf16", "-mamx-tile", "-mamx-bf16")
 
 REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")
-FP32_PANEL = 64  # PANEL in avx512_planning.c: the column panels of fp32_forward's packed weights
+FP32_PANEL = 48  # PANEL in avx512_planning.c: the column panels of fp32_forward's packed weights
 ACTIVATION_CODES = {"none": 0, "silu": 1, "relu": 2}
 MAX_COLUMN_PERIOD = 4096  # MAX_PERIOD in the C source: its per-column tables' length
 

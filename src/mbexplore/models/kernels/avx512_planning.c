@@ -6,18 +6,17 @@
  * Why a native fp32 forward: torch runs an fp32 hidden layer as three passes, a bmm (MKL), the
  * bias added in place, SiLU in place, each reading and writing the layer's whole output; at the
  * cart-pole planner's shape (5 members x 1,344 rows, 192 x 192) the bmm took 1.85 ms and the layer
- * 2.27 ms, where the kernel below takes 1.59 ms for the matmul with the bias and 2.0 ms with the
- * SiLU (tests/test_native_fp32.py checks the values; benchmarks/ab_planning.py the step). Here
- * each 6 x 64 block of outputs is summed in 24 zmm registers, starting from the bias, and SiLU is
- * applied to the registers before the one store; each member's rows go through every layer, 48
- * rows at a time, before the next rows (depth first, as the AMX forward), so no layer's output
- * leaves the core's L2.
+ * 2.27 ms, where a first version of the kernel below took 1.59 ms for the matmul with the bias and
+ * 2.0 ms with the SiLU (tests/test_native_fp32.py checks the values; benchmarks/ab_planning.py the
+ * step). Here each 8 x 48 block of outputs is summed in 24 zmm registers, starting from the bias,
+ * and SiLU is applied to the registers before the one store; each member's rows go through every
+ * layer, 48 rows at a time, before the next rows (depth first, as the AMX forward), so no layer's
+ * output leaves the core's L2.
  *
  * What it computes is torch's fp32 layer but for rounding: the sum of a row's products in k order
  * from the bias (torch: the products' sum in MKL's order, then the bias), and SiLU within 2 units
- * in the last place of the exact value (torch's: 1.2; see exp16 and silu32). Every output is
- * computed by one thread in a fixed order, so
- * results do not depend on the thread count.
+ * in the last place of the exact value (torch's: 1.2; see exp_in_range16 and silu32). Every output
+ * is computed by one thread in a fixed order, so results do not depend on the thread count.
  */
 #include <immintrin.h>
 #include <stdint.h>
@@ -28,25 +27,30 @@ enum { ACT_NONE = 0, ACT_SILU = 1, ACT_RELU = 2 }; /* as in amx_bf16_layer.c and
 
 /* exp(y) = 2^n exp(r), n = round(y log2(e)), r = y - n ln(2) in [-ln(2)/2, ln(2)/2] (ln(2) in two
  * parts, so r keeps its bits: with 2^(y log2(e)) instead, the rounding of y log2(e) alone costs
- * ~|y| x 1e-7 relative, 30 units in the last place at y = -50), exp(r) by its Taylor series to r^7
- * (truncation < 1e-8 relative). y is clamped to [-150 ln 2, 128 ln 2], where 2^n is 0 and +inf in
- * fp32 (results below 2^-126 are subnormal, with fewer bits, as fp32 has). */
-static inline __m512 exp16(__m512 y) {
-    /* max / min return their second operand when either is NaN: y second keeps a NaN */
-    y = _mm512_min_ps(_mm512_set1_ps(88.72283935546875f), _mm512_max_ps(_mm512_set1_ps(-103.97208404541016f), y));
-    const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(y, _mm512_set1_ps(1.44269504088896341f)),
-                                          _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+ * ~|y| x 1e-7 relative, 30 units in the last place at y = -50), exp(r) by a degree-6 polynomial
+ * fitted for relative error on that interval (< 2e-8 with these fp32 coefficients). For y in
+ * [-150 ln 2, 128 ln 2], where 2^n goes from 0 to +inf in fp32 (results below 2^-126 are
+ * subnormal, with fewer bits, as fp32 has); n by the 1.5 x 2^23 rounding trick. */
+static inline __m512 exp_in_range16(__m512 y) {
+    const __m512 round_magic = _mm512_set1_ps(12582912.0f);
+    const __m512 n = _mm512_sub_ps(_mm512_fmadd_ps(y, _mm512_set1_ps(1.44269504088896341f), round_magic), round_magic);
     __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), y); /* ln 2's first 16 bits: n x it is exact */
     r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187e-06f), r);    /* the rest of ln 2 */
-    __m512 p = _mm512_set1_ps(1.0f / 5040.0f);
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720.0f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120.0f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24.0f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6.0f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+    __m512 p = _mm512_set1_ps(0.0013843652559444308f);
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.00837415549904108f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.04166800156235695f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.16666431725025177f));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.4999999403953552f));
     p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
     p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
     return _mm512_scalef_ps(p, n);
+}
+
+/* exp(y) for any y: clamped into exp_in_range16's range (max / min return their second operand when
+ * either is NaN: y second keeps a NaN). */
+static inline __m512 exp16(__m512 y) {
+    return exp_in_range16(
+        _mm512_min_ps(_mm512_set1_ps(88.72283935546875f), _mm512_max_ps(_mm512_set1_ps(-103.97208404541016f), y)));
 }
 
 /* softplus(y) = max(y, 0) + log1p(exp(-|y|)); log1p(e) = 2 atanh(s) with s = e / (2 + e) in
@@ -235,7 +239,8 @@ int mbx_gather_input_f32(const float *raw, int64_t n, int64_t in_size, const int
  * torch does there; NaN stays NaN. */
 static inline __m512 silu32(__m512 x) {
     const __m512 one = _mm512_set1_ps(1.0f);
-    const __m512 u = exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(x)));
+    const __m512 minus_abs = _mm512_or_ps(x, _mm512_set1_ps(-0.0f)); /* -|x|: the sign bit set */
+    const __m512 u = exp_in_range16(_mm512_max_ps(_mm512_set1_ps(-103.97208404541016f), minus_abs)); /* NaN kept */
     const __m512 d = _mm512_add_ps(u, one);
     __m512 r = _mm512_rcp14_ps(d);
     r = _mm512_fmadd_ps(r, _mm512_fnmadd_ps(d, r, one), r); /* r + r (1 - d r) */
@@ -250,8 +255,10 @@ static inline __m512 activate32(__m512 v, const int act) {
 }
 
 /* The register block: TILE_ROWS rows x up to PANEL_VECTORS x 16 columns, 24 accumulators (of 32 zmm
- * registers; 4 more hold a k-row of weights, 1 the broadcast input). */
-enum { TILE_ROWS = 6, PANEL_VECTORS = 4, PANEL = 16 * PANEL_VECTORS, STRIP_ROWS = 48 };
+ * registers; 3 more hold a k-row of weights, 1 the broadcast input). 8 x 48 rather than 6 x 64: a
+ * panel of a 200-input layer, 38 KB, stays in the core's 48 KB L1 while the strip's tiles reuse it
+ * (cart-pole forward 6.8 -> 6.4 ms; 12 x 32 and 14 x 32 were slower). */
+enum { TILE_ROWS = 8, PANEL_VECTORS = 3, PANEL = 16 * PANEL_VECTORS, STRIP_ROWS = 48 };
 
 /*
  * o[r, :16 nv] = act(bias + sum_k a[r, k] w[k, :16 nv]) for the first `valid` (<= TILE_ROWS) rows
@@ -262,38 +269,38 @@ static inline __attribute__((always_inline)) void tile32(const float *a, int64_t
                                                          int64_t k, const float *bias, float *o, int64_t ldo,
                                                          const int act, const int nv) {
     const float *row[TILE_ROWS];
-#pragma GCC unroll 8
+#pragma GCC unroll 16
     for (int r = 0; r < TILE_ROWS; r++) row[r] = a + (r < valid ? r : valid - 1) * lda;
     __m512 acc[TILE_ROWS][PANEL_VECTORS];
-#pragma GCC unroll 8
+#pragma GCC unroll 16
     for (int v = 0; v < nv; v++) {
         const __m512 b = _mm512_loadu_ps(bias + 16 * v);
-#pragma GCC unroll 8
+#pragma GCC unroll 16
         for (int r = 0; r < TILE_ROWS; r++) acc[r][v] = b;
     }
     const int64_t pw = 16 * nv;
     for (int64_t kk = 0; kk < k; kk++) {
         __m512 wk[PANEL_VECTORS];
-#pragma GCC unroll 8
+#pragma GCC unroll 16
         for (int v = 0; v < nv; v++) wk[v] = _mm512_loadu_ps(w + kk * pw + 16 * v);
-#pragma GCC unroll 8
+#pragma GCC unroll 16
         for (int r = 0; r < TILE_ROWS; r++) {
             const __m512 x = _mm512_set1_ps(row[r][kk]);
-#pragma GCC unroll 8
+#pragma GCC unroll 16
             for (int v = 0; v < nv; v++) acc[r][v] = _mm512_fmadd_ps(x, wk[v], acc[r][v]);
         }
     }
-#pragma GCC unroll 8
+#pragma GCC unroll 16
     for (int r = 0; r < TILE_ROWS; r++) {
         if (r >= valid) break;
-#pragma GCC unroll 8
+#pragma GCC unroll 16
         for (int v = 0; v < nv; v++) _mm512_storeu_ps(o + r * ldo + 16 * v, activate32(acc[r][v], act));
     }
 }
 
 #define TILE32_FOR(ACT)                                                                   \
     switch (nv) {                                                                         \
-    case 4: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 4); break;                     \
+                     \
     case 3: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 3); break;                     \
     case 2: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 2); break;                     \
     default: tile32(a, lda, valid, w, k, bias, o, ldo, ACT, 1); break;                    \
