@@ -279,6 +279,7 @@ static inline __attribute__((always_inline)) void tile32(const float *a, int64_t
         for (int r = 0; r < TILE_ROWS; r++) acc[r][v] = b;
     }
     const int64_t pw = 16 * nv;
+#pragma GCC unroll 2 /* 6.6 -> 6.2 ms per cart-pole forward */
     for (int64_t kk = 0; kk < k; kk++) {
         __m512 wk[PANEL_VECTORS];
 #pragma GCC unroll 16
