@@ -382,7 +382,22 @@ def _aligned(width: int, align: int = FOLD_ALIGN) -> int:
     return -(-width // align) * align
 
 
-class FoldedBiasEnsemble:
+class _PlanningCopy:
+    """What the planning copies of a :class:`GaussianEnsemble` share: calling one is
+    :meth:`forward`, which is the subclass's ``forward_unclamped`` and then its ``clamp_logvar``."""
+
+    def __call__(self, x, members=None, workspace=None):
+        return self.forward(x, members, workspace)
+
+    def forward(
+        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (B', N, in) -> mean, logvar (B', N, out): fp32 from a native forward, else the copy's dtype."""
+        mean, raw_logvar = self.forward_unclamped(x, members, workspace)
+        return mean, self.clamp_logvar(raw_logvar)
+
+
+class FoldedBiasEnsemble(_PlanningCopy):
     """A reduced-precision inference copy of a :class:`GaussianEnsemble` whose biases
     ride inside the matmuls.
 
@@ -477,9 +492,6 @@ class FoldedBiasEnsemble:
         if self.uses_amx_kernel and not kernels.amx_bf16_status().available:
             self.uses_amx_kernel = False
 
-    def __call__(self, x, members=None, workspace=None):
-        return self.forward(x, members, workspace)
-
     @property
     def native_forward(self) -> bool:
         """Whether the forward runs natively (:meth:`kernel_forward_padded`, :meth:`gather_input`;
@@ -491,13 +503,6 @@ class FoldedBiasEnsemble:
         """A dealt model step's first-layer input for :meth:`kernel_forward_padded`: (P, :attr:`input_width`)
         bf16 (:func:`mbexplore.models.kernels.gather_model_input`)."""
         return kernels.gather_model_input(raw, mean, std, assignment, self.input_width)
-
-    def forward(
-        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: (B', N, in), any float dtype -> mean, logvar (B', N, out) in ``dtype`` (fp32 with the AMX kernel)."""
-        mean, raw_logvar = self.forward_unclamped(x, members, workspace)
-        return mean, self.clamp_logvar(raw_logvar)
 
     def forward_unclamped(
         self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None,
@@ -586,7 +591,7 @@ class FoldedBiasEnsemble:
         return soft_clamp_logvar(raw_logvar, self.min_logvar, self.max_logvar)
 
 
-class NativeFp32Ensemble:
+class NativeFp32Ensemble(_PlanningCopy):
     """An fp32 inference copy of a :class:`GaussianEnsemble` for the native AVX-512 forward
     (:func:`mbexplore.models.kernels.fp32_forward`), which fp32 planning runs where it can be
     built (``planner.kernel=auto`` on a CPU with AVX-512).
@@ -647,16 +652,6 @@ class NativeFp32Ensemble:
     @property
     def input_width(self) -> int:
         return self.in_size
-
-    def __call__(self, x, members=None, workspace=None):
-        return self.forward(x, members, workspace)
-
-    def forward(
-        self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: (B', N, in) -> mean, logvar (B', N, out) fp32."""
-        mean, raw_logvar = self.forward_unclamped(x, members, workspace)
-        return mean, self.clamp_logvar(raw_logvar)
 
     def forward_unclamped(
         self, x: torch.Tensor, members: torch.Tensor | None = None, workspace: ForwardWorkspace | None = None,
