@@ -456,6 +456,7 @@ def test_dealt_step_in_the_kernel_matches_the_torch_ops_on_the_same_forward(monk
     model.elites = torch.tensor([4, 0, 2]) if num_elites == 3 else model.elites
     model.normalizer.fit(torch.randn(500, obs_dim + action_dim, generator=gen) * 3 + 1)
     model.set_planning_dtype(torch.bfloat16)
+    model.native_noise = False  # torch.randn's draws, as the torch branch's
     assert model._kernel_deals(torch.zeros(1, obs_dim), torch.zeros(1, action_dim))
     obs = torch.randn(particles, obs_dim, generator=gen)
     action = torch.rand(particles, action_dim, generator=gen) * 2 - 1

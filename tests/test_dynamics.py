@@ -312,7 +312,12 @@ def test_step_matches_manual_per_particle_sampling():
     # Replay the same draws by hand.
     replay = _gen(17)
     assignment = model.draw_assignment(n, replay)
-    noise = torch.randn((n, OBS), generator=replay)
+    if model._draws_native_noise(obs):  # kernels.standard_normal where the AVX-512 library runs
+        from mbexplore.models import kernels
+
+        noise = kernels.standard_normal(kernels.draw_noise_key(replay), (n, OBS))
+    else:
+        noise = torch.randn((n, OBS), generator=replay)
     members = model.member_of_particle(assignment, n)
     with torch.no_grad():
         mean, logvar = model.predict_all_members(obs, act)

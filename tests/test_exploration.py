@@ -348,7 +348,13 @@ def test_planner_clamps_only_the_sampled_members_to_the_same_bits(monkeypatch, d
         member = model.member_of_particle(assignment, n)
         rows = torch.arange(n)
         expected_mean, expected_logvar = mean_all[member, rows], logvar_all[member, rows]
-        noise = torch.randn(expected_mean.shape, generator=torch.Generator().manual_seed(5), dtype=expected_mean.dtype)
+        if model._draws_native_noise(expected_mean):  # kernels.standard_normal where the AVX-512 library runs
+            from mbexplore.models import kernels
+
+            noise = kernels.standard_normal(kernels.draw_noise_key(torch.Generator().manual_seed(5)),
+                                            tuple(expected_mean.shape))
+        else:
+            noise = torch.randn(expected_mean.shape, generator=torch.Generator().manual_seed(5), dtype=expected_mean.dtype)
         expected = model.to_next_obs(obs, expected_mean + torch.exp(0.5 * expected_logvar) * noise)
 
         calls = []

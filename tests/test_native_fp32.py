@@ -212,6 +212,7 @@ def test_native_fp32_step_matches_torchs_layers(num_elites, propagation):
     """A dealt model step (and an all-member one with the disagreement) natively against the same
     model with planner.kernel=torch: the same random draws, values equal to fp32 rounding."""
     native_model = _model(propagation, num_elites)
+    native_model.native_noise = False  # torch.randn's draws, as the torch branch's
     torch_model = copy.deepcopy(native_model)
     torch_model.set_planning_dtype(torch.float32, kernel="torch")
     gen = torch.Generator().manual_seed(10)
@@ -268,6 +269,7 @@ def test_the_planning_copy_follows_weights_changed_in_place_and_a_fresh_model_us
     model = DynamicsModel(_ensemble(8, 6, 64, 2, seed=12), 6, 2, lambda o: o)  # no weights_changed() called
     model.normalizer.fit(torch.randn(200, 8, generator=gen))
     assert isinstance(model._planning_ensemble, NativeFp32Ensemble)
+    model.native_noise = False  # torch.randn's draws, so the torch branch's values can be compared
     obs, action = torch.randn(300, 6, generator=gen), torch.rand(300, 2, generator=gen)
     with torch.inference_mode():
         before, _ = model.step(obs, action, torch.Generator().manual_seed(1))
@@ -301,3 +303,74 @@ def test_an_activation_the_kernel_lacks_plans_with_torch_and_says_nothing(recwar
     model = DynamicsModel(_ensemble(8, 6, 32, 2, seed=14, activation="tanh"), 6, 2, lambda o: o)
     assert model._planning_ensemble is model.ensemble
     assert not [w for w in recwarn if w.category is KernelFallbackWarning]
+
+
+@needs_native
+def test_standard_normal_is_standard_normal_and_a_function_of_key_and_index():
+    key, other_key = torch.tensor([12345]), torch.tensor([-2**63 + 12345])
+    z = kernels.standard_normal(key, (1000, 1000)).double().flatten()
+    n = z.numel()
+    assert abs(z.mean().item()) < 5 / n**0.5 and abs(z.var().item() - 1) < 5 * (2 / n) ** 0.5
+    assert abs(((z - z.mean()) ** 4).mean().item() / z.var().item() ** 2 - 3) < 0.05
+    ordered, _ = torch.sort(z)
+    cdf = torch.special.ndtr(ordered)
+    i = torch.arange(1, n + 1, dtype=torch.float64)
+    ks = torch.maximum(i / n - cdf, cdf - (i - 1) / n).max().item()
+    assert ks * n**0.5 < 1.63  # Kolmogorov-Smirnov at the 1% level
+    assert abs(torch.corrcoef(torch.stack([z[:-1], z[1:]]))[0, 1].item()) < 5 / n**0.5
+    other = kernels.standard_normal(other_key, (1000, 1000)).double().flatten()
+    assert abs(torch.corrcoef(torch.stack([z, other]))[0, 1].item()) < 5 / n**0.5
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert torch.equal(kernels.standard_normal(key, (1000, 1000)).double().flatten(), z)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(kernels.standard_normal(key, (77,)), kernels.standard_normal(key, (1000,))[:77])
+    with pytest.raises(ValueError, match="key must be"):
+        kernels.standard_normal(12345, (3,))
+
+
+@needs_native
+def test_sampling_pass_draws_the_keys_normals():
+    """noise_key: the pass's own draws are standard_normal(key)'s values, bit for bit."""
+    gen = torch.Generator().manual_seed(16)
+    particles, out_size = 703, 6
+    model = _model()
+    dealing = model.draw_assignment(particles, gen)
+    mean, raw = torch.randn(dealing.numel(), out_size, generator=gen), torch.randn(dealing.numel(), out_size, generator=gen)
+    obs = torch.randn(particles, out_size, generator=gen)
+    delta, low, high = torch.tensor([1, 0, 1, 1, 0, 1], dtype=torch.bool), torch.full((6,), -10.0), torch.full((6,), 0.5)
+    key = kernels.draw_noise_key(gen)
+    drawn = kernels.sample_next_obs(mean, raw, dealing, None, obs, delta, low, high, noise_key=key)
+    given = kernels.sample_next_obs(mean, raw, dealing, kernels.standard_normal(key, (particles, out_size)), obs, delta,
+                                    low, high)
+    assert torch.equal(drawn, given)
+    with pytest.raises(ValueError, match="noise or noise_key"):
+        kernels.sample_next_obs(mean, raw, dealing, given, obs, delta, low, high, noise_key=key)
+    with pytest.raises(ValueError, match="noise_key must be"):
+        kernels.sample_next_obs(mean, raw, dealing, None, obs, delta, low, high)
+
+
+@needs_native
+def test_a_native_noise_step_is_seeded_and_unbiased():
+    """With native_noise (the default) a step is a function of the generator's seed, and its
+    particles' deviations from their members' means, in units of their standard deviations, are
+    standard normal."""
+    model = _model()
+    gen = torch.Generator().manual_seed(17)
+    obs = torch.randn(1, 6, generator=gen).expand(4000, -1).contiguous()
+    action = torch.rand(1, 2, generator=gen).expand(4000, -1).contiguous()
+    with torch.inference_mode():
+        first, _ = model.step(obs, action, torch.Generator().manual_seed(5))
+        again, _ = model.step(obs, action, torch.Generator().manual_seed(5))
+        other, _ = model.step(obs, action, torch.Generator().manual_seed(6))
+        model.native_noise = False
+        via_randn, _ = model.step(obs, action, torch.Generator().manual_seed(5))
+        mean, logvar = model.predict_all_members(obs[:1], action[:1], planning=True)
+    assert torch.equal(first, again) and not torch.equal(first, other) and not torch.equal(first, via_randn)
+    # every particle starts from the same state: member k's particles spread around member k's mean
+    member = model.member_of_particle(model.draw_assignment(4000, torch.Generator().manual_seed(5)), 4000)
+    target = torch.where(model.delta_mask, first - obs, first)
+    z = (target - mean[member, 0]) / torch.exp(0.5 * logvar[member, 0])
+    assert abs(z.mean().item()) < 0.05 and abs(z.std().item() - 1) < 0.05

@@ -101,6 +101,12 @@ class DynamicsModel(nn.Module):
         self._planning_copy_key: tuple | None = None  # the weights' storage and versions the copy was made from
         self._planning_params: list[torch.Tensor] = []  # the ensemble's parameters then
         self._planning_workspace = ForwardWorkspace()
+        # On a CPU with the AVX-512 library a model step's Gaussian noise comes from a counter-based
+        # generator keyed by one draw of the planner's generator (kernels.standard_normal: the same
+        # distribution as torch.randn, other values; a dealt step on a native forward draws it inside
+        # its sampling pass: 164 against 263 us for the cart-pole pass with torch.randn's noise).
+        # False: torch.randn in every branch.
+        self.native_noise = True
         widths = [m.weight.shape[-1] for m in ensemble.modules() if isinstance(m, EnsembleLinear)]
         self._widest_layer = max(widths, default=2 * obs_dim)  # sizes the planning row chunks
         # Per-dim std of the training targets (set by the trainer). With
@@ -377,9 +383,19 @@ class DynamicsModel(nn.Module):
             slot = self._inverse_dealing(assignment)[:n]
             mean = mean_g.reshape(padded, self.obs_dim).index_select(0, slot)
             logvar = logvar_g.reshape(padded, self.obs_dim).index_select(0, slot)
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        if self._draws_native_noise(mean):
+            noise = kernels.standard_normal(kernels.draw_noise_key(generator), tuple(mean.shape))
+        else:
+            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         prediction = mean + torch.exp(0.5 * logvar) * noise
         return self.to_next_obs(obs, prediction), disagreement
+
+    def _draws_native_noise(self, like: torch.Tensor) -> bool:
+        """Whether a step's noise for fp32 CPU values like ``like`` comes from kernels.standard_normal
+        (:attr:`native_noise`, where the AVX-512 library runs): every branch of :meth:`step` draws it
+        the same way, so the branches agree for one generator state."""
+        return (self.native_noise and like.device.type == "cpu" and like.dtype == torch.float32
+                and kernels.native_status().available)
 
     def _kernel_deals(self, obs: torch.Tensor, action: torch.Tensor) -> bool:
         """Whether a dealt model step of these fp32 states and actions runs end to end natively
@@ -395,17 +411,22 @@ class DynamicsModel(nn.Module):
         native calls instead of ~15 torch ops: the input normalized, dealt (and for bf16 rounded) in
         one pass (``ensemble.gather_input``), the members' layers, and the
         clamp, the sample and the delta in one pass back to particle order
-        (:func:`~mbexplore.models.kernels.sample_next_obs`). The same random draws in the same
-        order as the torch branch; the same values but for exp's last bits. (N, O) -> (N, O)."""
+        (:func:`~mbexplore.models.kernels.sample_next_obs`). The dealing is drawn as in the torch
+        branch; the noise in the sampling pass from one key drawn from ``generator``
+        (:attr:`native_noise`; with it False, torch.randn's values as the torch branch draws them, and
+        then the torch branch's values but for exp's last bits). (N, O) -> (N, O)."""
         ensemble = self._planning_ensemble
         n, padded = obs.shape[0], assignment.numel()
         assignment = assignment.long()  # the torch branch takes int32 dealings too
         h = ensemble.gather_input(self.raw_input(obs, action), self.normalizer.mean, self.normalizer.std, assignment)
         mean, raw_logvar = ensemble.kernel_forward_padded(h.view(self.num_elites, padded // self.num_elites, -1),
                                                           self._elite_members())
-        noise = torch.randn((n, self.obs_dim), generator=generator, dtype=torch.float32)
+        if self._draws_native_noise(obs):
+            noise, key = None, kernels.draw_noise_key(generator)
+        else:
+            noise, key = torch.randn((n, self.obs_dim), generator=generator, dtype=torch.float32), None
         return kernels.sample_next_obs(mean.view(padded, self.obs_dim), raw_logvar.view(padded, self.obs_dim), assignment,
-                                       noise, obs, self.delta_mask, *ensemble.kernel_logvar_bounds)
+                                       noise, obs, self.delta_mask, *ensemble.kernel_logvar_bounds, noise_key=key)
 
     def disagreement_of(self, member_means: torch.Tensor) -> torch.Tensor:
         """Eq. 3.1: unbiased variance across members of the predicted means, averaged over dims.

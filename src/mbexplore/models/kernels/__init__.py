@@ -170,13 +170,15 @@ def _load_native() -> KernelStatus:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     library.mbx_soft_clamp.argtypes = [ptr, i64, i64, i64, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_soft_clamp.restype = None
-    library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
+    library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_sample_step.restype = ctypes.c_int
     library.mbx_gather_input_f32.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_gather_input_f32.restype = ctypes.c_int
     library.mbx_fp32_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
                                          ptr, ptr, i64, i64]
     library.mbx_fp32_forward.restype = ctypes.c_int
+    library.mbx_normal_fill.argtypes = [ptr, ptr, i64, ctypes.c_int]
+    library.mbx_normal_fill.restype = None
     library.mbx_fp32_panel_width.restype = ctypes.c_int64
     if library.mbx_fp32_panel_width() != FP32_PANEL:
         return KernelStatus(False, f"its panel width is {library.mbx_fp32_panel_width()}, not {FP32_PANEL}",
@@ -438,8 +440,9 @@ def _gather_inputs(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, ass
 
 
 def _need_native() -> None:
-    if _native is None:
-        raise RuntimeError("the AVX-512 kernels are not loaded (see native_status())")
+    """Load the AVX-512 library on first use; a clear error where it cannot be."""
+    if _native is None and not native_status().available:
+        raise RuntimeError(f"the AVX-512 kernels are unavailable here: {native_status().reason}")
 
 
 def pack_fp32_weight(weight: torch.Tensor, bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -502,22 +505,33 @@ def fp32_forward(x: torch.Tensor, packed: list[torch.Tensor], biases: list[torch
     return mean, logvar
 
 
-def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: torch.Tensor, noise: torch.Tensor,
-                    obs: torch.Tensor, delta_mask: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: torch.Tensor,
+                    noise: torch.Tensor | None, obs: torch.Tensor, delta_mask: torch.Tensor, low: torch.Tensor,
+                    high: torch.Tensor, noise_key: torch.Tensor | None = None) -> torch.Tensor:
     """The sampling half of a dealt model step, in one native pass: (N, O) next observations.
 
     mean, raw_logvar: (P, O) fp32, the members' outputs on the dealt rows (grouped order,
     P = padded slots); assignment: (P,) int64, which particle each row is (>= N: padding);
     noise, obs: (N, O) fp32 in particle order; delta_mask: (O,) bool; low, high: (O,) the
     soft clamp's bounds. For particle p on row j: ``mean[j] + exp(0.5 clamp(raw[j])) * noise[p]``,
-    plus ``obs[p]`` on the delta dims (``DynamicsModel.step`` and ``to_next_obs``).
+    plus ``obs[p]`` on the delta dims (``DynamicsModel.step`` and ``to_next_obs``). ``noise``
+    None: drawn in the pass, ``standard_normal(noise_key, (N, O))``'s values, without writing them.
     """
     _need_native()
     padded, out_size = mean.shape
     rows = obs.shape[0]
-    tensors = (mean, raw_logvar, noise, obs, low, high)
+    if noise is None:
+        _check_key(noise_key, "without noise, noise_key")
+    elif noise_key is not None:
+        raise ValueError("give noise or noise_key, not both")
+    tensors = (mean, raw_logvar, obs, low, high) + (() if noise is None else (noise,))
     if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in tensors):
         raise ValueError("sample_next_obs takes fp32 CPU tensors")
+    if noise is None:
+        noise = obs  # only its shape is checked below; the kernel gets NULL
+        key = noise_key
+    else:
+        key = None
     if (raw_logvar.shape != (padded, out_size) or noise.shape != (rows, out_size) or obs.shape != (rows, out_size)
             or assignment.shape != (padded,) or assignment.dtype != torch.int64 or delta_mask.shape != (out_size,)):
         raise ValueError(f"shapes must be (P, O) for mean and raw_logvar, (N, O) for noise and obs, (P,) int64 for "
@@ -529,12 +543,14 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
     if padded * out_size >= 2**31:
         raise ValueError("sample_next_obs indexes with 32 bits: P x O must be < 2^31")
     mean, raw_logvar, noise, obs, assignment = (t.contiguous() for t in (mean, raw_logvar, noise, obs, assignment))
+    noise_pointer = None if key is not None else noise.data_ptr()
+    key_pointer = None if key is None else key.data_ptr()
     mask = delta_mask.to(torch.uint8).contiguous()
     low = low.detach().reshape(-1).float().contiguous()
     high = high.detach().reshape(-1).float().contiguous()
     out = torch.empty(rows, out_size, dtype=torch.float32)
     code = _native.mbx_sample_step(mean.data_ptr(), raw_logvar.data_ptr(), out_size, assignment.data_ptr(), padded,
-                                    rows, noise.data_ptr(), obs.data_ptr(), mask.data_ptr(), low.data_ptr(),
+                                    rows, noise_pointer, key_pointer, obs.data_ptr(), mask.data_ptr(), low.data_ptr(),
                                     high.data_ptr(), out.data_ptr(), torch.get_num_threads())
     if code == -2:
         raise ValueError(f"sample_next_obs needs lcm(O, 16) <= {MAX_COLUMN_PERIOD} (O = {out_size})")
@@ -542,6 +558,32 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
         raise ValueError(f"assignment must deal each of the {rows} particles to exactly one of the {padded} rows")
     _check(code, "sample_next_obs could not allocate its table of rows")
     return out
+
+
+def standard_normal(key: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """Standard normal fp32 draws that are a function of ``key`` (a (1,) int64 CPU tensor, from
+    :func:`draw_noise_key`) and each value's index alone: the same values for any thread count, and
+    those :func:`sample_next_obs` draws for that key. Fewer than 2^31 values."""
+    _need_native()
+    _check_key(key, "key")
+    count = math.prod(shape)
+    if count >= 2**31:
+        raise ValueError(f"standard_normal draws fewer than 2^31 values (asked for {count})")
+    out = torch.empty(shape, dtype=torch.float32)
+    _native.mbx_normal_fill(key.data_ptr(), out.data_ptr(), count, torch.get_num_threads())
+    return out
+
+
+def draw_noise_key(generator: torch.Generator) -> torch.Tensor:
+    """A key for :func:`standard_normal` / :func:`sample_next_obs`: one int64 drawn from ``generator``
+    (a CPU one), left in a tensor, which the kernel reads (no host read-back in the planning loop)."""
+    return torch.randint(-2**63, 2**63 - 1, (1,), dtype=torch.int64, generator=generator)
+
+
+def _check_key(key, what: str) -> None:
+    if not (isinstance(key, torch.Tensor) and key.shape == (1,) and key.dtype == torch.int64
+            and key.device.type == "cpu" and key.is_contiguous()):
+        raise ValueError(f"{what} must be a (1,) int64 CPU tensor from draw_noise_key (got {key!r})")
 
 
 def sample_step_supports(out_size: int) -> bool:

@@ -134,20 +134,110 @@ void mbx_soft_clamp(const float *raw, int64_t rows, int64_t raw_stride, int64_t 
 }
 
 /*
+ * Standard normal draws from a counter: value i of key (a 64-bit word drawn from the run's torch
+ * generator) is a function of (key, i) alone, so a pass makes the same draws whatever its thread
+ * count and order. Each value takes two 24-bit uniforms, u = (h + 1/2) 2^-24 with h the top 24 bits
+ * of a hash of the counter 2 i + s (s = 0, 1), and Box and Muller's z = sqrt(-2 ln u1) cos(2 pi u2)
+ * (exact for exact uniforms; |z| < 5.9 here, as u1 >= 2^-25). The hash applies the 32-bit mixer
+ * twice, around the key's low and high words (one round's streams for two keys would be the same
+ * values shifted by an index offset). The mixer is the xor-shift-multiply "lowbias32" whose
+ * constants C. Wellons found by search (hash-prospector, public domain): a bijection of 32-bit
+ * words with low bias. torch.randn draws other values of the same distribution.
+ */
+static inline __m512i mix32(__m512i x) {
+    x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
+    x = _mm512_mullo_epi32(x, _mm512_set1_epi32(0x7feb352d));
+    x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 15));
+    x = _mm512_mullo_epi32(x, _mm512_set1_epi32((int32_t)0x846ca68bu));
+    return _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
+}
+
+/* A uniform in (0, 1) for each 32-bit counter. */
+static inline __m512 uniform16(__m512i counter, uint32_t key_lo, uint32_t key_hi) {
+    const __m512i h = mix32(_mm512_xor_si512(mix32(_mm512_add_epi32(counter, _mm512_set1_epi32((int32_t)key_lo))),
+                                             _mm512_set1_epi32((int32_t)key_hi)));
+    const __m512 top = _mm512_cvtepi32_ps(_mm512_srli_epi32(h, 8)); /* 24 bits: exact in fp32 */
+    return _mm512_fmadd_ps(top, _mm512_set1_ps(0x1p-24f), _mm512_set1_ps(0x1p-25f));
+}
+
+/* ln(u) for normal positive u: u = m 2^e with m in [3/4, 3/2), ln m = 2 atanh(t), t = (m - 1) / (m + 1)
+ * in [-1/7, 1/5], by its series to t^11 (error < 1e-9). */
+static inline __m512 log16(__m512 u) {
+    const __m512 m = _mm512_getmant_ps(u, _MM_MANT_NORM_p75_1p5, _MM_MANT_SIGN_src);
+    __m512 e = _mm512_getexp_ps(u); /* floor(log2 u): one less than m's exponent when m < 1 */
+    e = _mm512_mask_add_ps(e, _mm512_cmp_ps_mask(m, _mm512_set1_ps(1.0f), _CMP_LT_OQ), e, _mm512_set1_ps(1.0f));
+    const __m512 t = _mm512_div_ps(_mm512_sub_ps(m, _mm512_set1_ps(1.0f)), _mm512_add_ps(m, _mm512_set1_ps(1.0f)));
+    const __m512 t2 = _mm512_mul_ps(t, t);
+    __m512 q = _mm512_set1_ps(1.0f / 11.0f);
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 9.0f));
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 7.0f));
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 5.0f));
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 3.0f));
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f));
+    return _mm512_fmadd_ps(e, _mm512_set1_ps(0.693147180559945309f), _mm512_mul_ps(_mm512_add_ps(t, t), q));
+}
+
+/* cos(2 pi u) for u in [0, 1): with y = |u - 1/2| in [0, 1/2], cos(2 pi u) = -cos(2 pi y), and
+ * cos(2 pi y) = +-cos(theta) with theta = 2 pi min(y, 1/2 - y) in [0, pi/2] (minus past y = 1/4), by
+ * its Taylor series to theta^12 (error < 1e-8). */
+static inline __m512 cos_turn16(__m512 u) {
+    const __m512 y = _mm512_abs_ps(_mm512_sub_ps(u, _mm512_set1_ps(0.5f)));
+    const __m512 w = _mm512_min_ps(y, _mm512_sub_ps(_mm512_set1_ps(0.5f), y));
+    const __m512 theta = _mm512_mul_ps(w, _mm512_set1_ps(6.28318530717958648f));
+    const __m512 t2 = _mm512_mul_ps(theta, theta);
+    __m512 c = _mm512_set1_ps(1.0f / 479001600.0f);
+    c = _mm512_fmadd_ps(c, t2, _mm512_set1_ps(-1.0f / 3628800.0f));
+    c = _mm512_fmadd_ps(c, t2, _mm512_set1_ps(1.0f / 40320.0f));
+    c = _mm512_fmadd_ps(c, t2, _mm512_set1_ps(-1.0f / 720.0f));
+    c = _mm512_fmadd_ps(c, t2, _mm512_set1_ps(1.0f / 24.0f));
+    c = _mm512_fmadd_ps(c, t2, _mm512_set1_ps(-0.5f));
+    c = _mm512_fmadd_ps(c, t2, _mm512_set1_ps(1.0f));
+    /* -cos(2 pi y): minus for y <= 1/4, plus past it */
+    return _mm512_mask_mov_ps(_mm512_sub_ps(_mm512_setzero_ps(), c),
+                              _mm512_cmp_ps_mask(y, _mm512_set1_ps(0.25f), _CMP_GT_OQ), c);
+}
+
+/* The standard normals of values first .. first + 15 of a key (first + 15 < 2^31). */
+static inline __m512 normal16(int64_t first, uint32_t key_lo, uint32_t key_hi) {
+    const __m512i index = _mm512_add_epi32(_mm512_set1_epi32((int32_t)first),
+                                           _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0));
+    const __m512i counter = _mm512_add_epi32(index, index); /* 2 i: below 2^32 */
+    const __m512 u1 = uniform16(counter, key_lo, key_hi);
+    const __m512 u2 = uniform16(_mm512_add_epi32(counter, _mm512_set1_epi32(1)), key_lo, key_hi);
+    const __m512 radius = _mm512_sqrt_ps(_mm512_mul_ps(log16(u1), _mm512_set1_ps(-2.0f)));
+    return _mm512_mul_ps(radius, cos_turn16(u2));
+}
+
+/* out[i] = the standard normal of value i of *key_at, i < n (< 2^31). The key is read here, from a
+ * tensor drawn from the torch generator, so the caller never reads it back (on a GPU, a sync). */
+void mbx_normal_fill(const uint64_t *key_at, float *out, int64_t n, int threads) {
+    const uint64_t key = *key_at;
+    const int64_t vectors = (n + 15) / 16;
+    const uint32_t key_lo = (uint32_t)key, key_hi = (uint32_t)(key >> 32);
+#pragma omp parallel for num_threads(n >= 65536 ? threads : 1) schedule(static)
+    for (int64_t v = 0; v < vectors; v++) {
+        const int64_t f = 16 * v, left = n - f;
+        const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+        _mm512_mask_storeu_ps(out + f, m, normal16(f, key_lo, key_hi));
+    }
+}
+
+/*
  * The sampling half of a model step (DynamicsModel.step, random or fixed dealing), in one pass:
  * for particle p, dealt to grouped row j (assignment[j] = p),
  *     logvar = soft_clamp(raw[j]),  prediction = mean[j] + exp(0.5 logvar) * noise[p],
  *     next[p] = obs[p] + prediction where delta_mask, else prediction,
  * the torch path's operations in its order (exp differs by < 1e-7 relative). mean, raw:
- * (padded, out_size) grouped rows; noise, obs, next: (n, out_size) particles, contiguous.
+ * (padded, out_size) grouped rows; noise, obs, next: (n, out_size) particles, contiguous; noise
+ * NULL: value i of the particles' flat order draws normal i of *noise_key (mbx_normal_fill).
  * The values are taken 16 at a time in the particles' flat order, the grouped rows' values
  * gathered (the planner's 4-value rows would fill a quarter of a vector each). Needs
  * lcm(out_size, 16) <= 4096 and padded * out_size < 2^31. Returns -1 when out of memory, -3 when the
  * assignment is not a dealing (a value outside [0, padded), or a particle given no row or two).
  */
 int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const int64_t *assignment,
-                    int64_t padded, int64_t n, const float *noise, const float *obs, const uint8_t *delta_mask,
-                    const float *lo, const float *hi, float *next, int threads) {
+                    int64_t padded, int64_t n, const float *noise, const uint64_t *noise_key, const float *obs,
+                    const uint8_t *delta_mask, const float *lo, const float *hi, float *next, int threads) {
     const int64_t total = n * out_size;
     if (total <= 0) return 0;
     const int64_t period = column_period(out_size);
@@ -181,6 +271,8 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
     }
     const __m512i stride = _mm512_set1_epi32((int32_t)out_size);
     const int64_t vectors = (total + 15) / 16;
+    const uint64_t key = noise ? 0 : *noise_key;
+    const uint32_t key_lo = (uint32_t)key, key_hi = (uint32_t)(key >> 32);
 #pragma omp parallel for num_threads(total >= 8192 ? threads : 1) schedule(static)
     for (int64_t v = 0; v < vectors; v++) {
         const int64_t f = 16 * v, left = total - f, phase = f % period;
@@ -194,7 +286,8 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
         const __m512 r = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, at, raw, 4);
         const __m512 logvar = soft_clamp16(r, _mm512_load_ps(lo_rep + phase), _mm512_load_ps(hi_rep + phase));
         const __m512 sd = exp16(_mm512_mul_ps(logvar, _mm512_set1_ps(0.5f)));
-        const __m512 prediction = _mm512_add_ps(mu, _mm512_mul_ps(sd, _mm512_maskz_loadu_ps(m, noise + f)));
+        const __m512 z = noise ? _mm512_maskz_loadu_ps(m, noise + f) : normal16(f, key_lo, key_hi);
+        const __m512 prediction = _mm512_add_ps(mu, _mm512_mul_ps(sd, z));
         const __m512 with_obs = _mm512_add_ps(_mm512_maskz_loadu_ps(m, obs + f), prediction);
         _mm512_mask_storeu_ps(next + f, m, _mm512_mask_mov_ps(prediction, (__mmask16)delta_of[phase / 16], with_obs));
     }
