@@ -306,10 +306,12 @@ def test_exploration_run_logs_and_resumes_exactly(tmp_path, agent):
 
 
 def test_chunked_all_member_forward_matches_one_piece(monkeypatch):
-    """Planning runs the all-member forward in row chunks; the numbers are those of one piece."""
+    """Planning with torch's kernels runs the all-member forward in row chunks (a native forward runs
+    it in one call); the numbers are those of one piece."""
     from mbexplore.models import dynamics
 
     model = _model(seed=5)
+    model.set_planning_dtype(torch.float32, kernel="torch")
     # 330 rows of 5 members x 16 fp32 units per chunk, so the test stays small; rounded
     # down to a multiple of 64 rows (equal row blocks for the threads).
     monkeypatch.setattr(dynamics, "PLANNING_CHUNK_BYTES", 330 * 5 * 16 * 4)

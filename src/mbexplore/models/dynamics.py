@@ -242,7 +242,7 @@ class DynamicsModel(nn.Module):
         return mean, self._planning_logvar(raw_logvar)
 
     def _plan_all_members(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Every member on every input in the planning precision, in row chunks on CPUs:
+        """Every member on every input in the planning precision, in row chunks on CPUs with torch's kernels:
         (N, O), (N, A) -> mean (B, N, O) in fp32 and the unclamped log-variance (B, N, O)
         in ``planning_dtype`` or, from a native forward, fp32 (the planner clamps only the rows it
         samples from)."""
@@ -250,14 +250,10 @@ class DynamicsModel(nn.Module):
         chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
         ensemble = self._planning_ensemble
         if getattr(ensemble, "native_forward", False):
-            # The kernel writes each chunk's outputs into its rows of one array: no concatenation.
-            shape = (self.ensemble_size, x.shape[0], self.obs_dim)
-            mean, raw_logvar = torch.empty(shape, dtype=torch.float32), torch.empty(shape, dtype=torch.float32)
-            for i in range(0, x.shape[0], chunk):
-                rows = slice(i, i + chunk)
-                ensemble.forward_unclamped(x[rows].unsqueeze(0).expand(self.ensemble_size, -1, -1),
-                                           workspace=self._planning_workspace, outputs=(mean[:, rows], raw_logvar[:, rows]))
-            return mean, raw_logvar
+            # The native forwards run depth first, each strip's activations in the core's cache: one
+            # call for all rows (cart-pole explore shape, 5 x 7,000 rows, interleaved medians: fp32 30.7
+            # against 32.0 ms in 1,536-row chunks, bf16 6.8 against 7.3 ms in 3,136-row ones).
+            return ensemble.forward_unclamped(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
         parts = [
             self._plan_forward_unclamped(x[i : i + chunk].unsqueeze(0).expand(self.ensemble_size, -1, -1))
             for i in range(0, max(1, x.shape[0]), chunk)
