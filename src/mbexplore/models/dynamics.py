@@ -247,13 +247,13 @@ class DynamicsModel(nn.Module):
         in ``planning_dtype`` or, from a native forward, fp32 (the planner clamps only the rows it
         samples from)."""
         x = self.model_input(obs, action)
-        chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
         ensemble = self._planning_ensemble
         if getattr(ensemble, "native_forward", False):
             # The native forwards run depth first, each strip's activations in the core's cache: one
             # call for all rows (cart-pole explore shape, 5 x 7,000 rows, interleaved medians: fp32 30.7
             # against 32.0 ms in 1,536-row chunks, bf16 6.8 against 7.3 ms in 3,136-row ones).
             return ensemble.forward_unclamped(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
+        chunk = self.planning_chunk_rows() if x.device.type == "cpu" else max(1, x.shape[0])
         parts = [
             self._plan_forward_unclamped(x[i : i + chunk].unsqueeze(0).expand(self.ensemble_size, -1, -1))
             for i in range(0, max(1, x.shape[0]), chunk)
