@@ -64,7 +64,9 @@ class TrajectorySampler:
         n = population * self.num_particles
         # Particle k belongs to candidate k // num_particles.
         states = obs.to(action_sequences.dtype).expand(n, -1)
-        actions = action_sequences.repeat_interleave(self.num_particles, dim=0)  # (N, H, A)
+        # (H, N, A): each model step's actions contiguous (a strided (N, A) slice of (N, H, A)
+        # made the reward's ||a||^2 several times slower).
+        actions = action_sequences.transpose(0, 1).repeat_interleave(self.num_particles, dim=1).contiguous()
         fixed = self.model.propagation == "fixed_model"
         assignment = self.model.draw_assignment(n, self.generator) if fixed else None
         objective = self.step_objective
@@ -72,7 +74,7 @@ class TrajectorySampler:
         total = torch.zeros(n, dtype=states.dtype, device=states.device)
         alive = torch.ones(n, dtype=torch.bool, device=states.device)
         for t in range(horizon):
-            action = actions[:, t]
+            action = actions[t]
             # At t = 0 all particles of a candidate share state and action, so the
             # model may run once per candidate where that saves evaluations
             # (DynamicsModel.step, `repeats`).
@@ -83,6 +85,6 @@ class TrajectorySampler:
             reward = self.reward_fn(action, states).squeeze(-1)
             value = reward if objective is None else objective(reward, disagreement)
             # A terminated particle earns nothing after the step that ended it.
-            total = total + torch.where(alive, value, torch.zeros_like(value))
-            alive = alive & ~self.termination_fn(action, states).squeeze(-1)
+            total.add_(torch.where(alive, value, 0.0))
+            alive.logical_and_(self.termination_fn(action, states).squeeze(-1).logical_not())
         return total.view(population, self.num_particles).mean(dim=1)
