@@ -329,7 +329,7 @@ def test_wrappers_refuse_tensors_the_kernel_cannot_take():
     with pytest.raises(ValueError, match="fp32 CPU"):
         kernels.soft_clamp(torch.zeros(3, 4), torch.zeros(4).bfloat16(), torch.zeros(4))
     dealing = torch.arange(10)
-    with pytest.raises(ValueError, match="I <= 8"):
+    with pytest.raises(ValueError, match="more than the width 8"):
         kernels.gather_model_input(torch.zeros(10, 9), torch.zeros(9), torch.ones(9), dealing, 8)
     with pytest.raises(ValueError, match="int64"):
         kernels.gather_model_input(torch.zeros(10, 4), torch.zeros(4), torch.ones(4), dealing.int(), 8)

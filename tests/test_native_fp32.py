@@ -183,6 +183,71 @@ def test_gather_fp32_equals_the_torch_path_bit_for_bit():
         kernels.gather_model_input_fp32(raw, model.normalizer.mean, model.normalizer.std, dealing + 10)
 
 
+def _torch_gather(blocks, mean, std, dealing, bf16_width=None):
+    """The torch path's concatenation, normalize, zero padding and dealing (and bf16 rounding, ones)."""
+    x = (torch.cat(blocks, dim=-1) - mean) / std
+    x = torch.cat([x, x.new_zeros(dealing.numel() - x.shape[0], x.shape[1])]).index_select(0, dealing)
+    return x if bf16_width is None else F.pad(x.to(torch.bfloat16), (0, bf16_width - x.shape[1]), value=1.0)
+
+
+@needs_native
+@pytest.mark.parametrize("bf16_width", [None, 32, 48])
+def test_gather_reads_column_blocks_where_they_are(bf16_width):
+    """The input's blocks as a task's features give them (strided slices, new columns, one row
+    broadcast to all particles) are laid side by side, normalized and dealt, as torch.cat and the
+    torch path would, bit for bit; blocks straddle the kernel's 16-column chunks."""
+    gen = torch.Generator().manual_seed(11)
+    rows, obs_dim = 703, 18
+    obs = torch.randn(rows, obs_dim, generator=gen) * 3
+    action = torch.rand(rows, 6, generator=gen) * 2 - 1
+    context = torch.randn(1, 2, generator=gen).expand(rows, -1)  # row stride 0
+    blocks = [obs[:, 1:2], torch.sin(obs[:, 2:3]), torch.cos(obs[:, 2:3]), obs[:, 3:], context, action]
+    width = sum(b.shape[1] for b in blocks)  # 26: two chunks, obs[:, 3:] across their border
+    mean, std = torch.randn(width, generator=gen), torch.rand(width, generator=gen) + 0.2
+    dealing = torch.cat([torch.randperm(rows, generator=gen), torch.arange(rows, 705)])
+    dealing = dealing[torch.randperm(705, generator=gen)]
+    if bf16_width is None:
+        got = kernels.gather_model_input_fp32(blocks, mean, std, dealing)
+    else:
+        got = kernels.gather_model_input(blocks, mean, std, dealing, bf16_width)
+    want = _torch_gather(blocks, mean, std, dealing, bf16_width)
+    assert got.shape == want.shape and got.dtype == want.dtype and torch.equal(got, want)
+    one = kernels.gather_model_input_fp32(torch.cat(blocks, dim=-1), mean, std, dealing)
+    assert torch.equal(one, _torch_gather(blocks, mean, std, dealing))  # one (N, I) block, as before
+
+
+@needs_native
+def test_bf16_gather_rounds_as_torch_rounds_ties_and_nans():
+    """Round to nearest even at exact ties (fp32 values halfway between two bf16 values), NaN
+    stays NaN, infinities stay infinite: the values torch's .to(bfloat16) gives."""
+    ties = torch.tensor([1.0 + 2.0**-8, 1.0 + 3 * 2.0**-8, -(1.0 + 2.0**-8), 3.0e38, -3.4e38, 1e-39])
+    raw = torch.cat([ties, torch.tensor([float("nan"), float("inf"), -float("inf"), 0.0])]).view(1, -1)
+    raw = raw.expand(3, -1).contiguous()
+    width = raw.shape[1]
+    got = kernels.gather_model_input(raw, torch.zeros(width), torch.ones(width), torch.arange(3), 16)
+    want = F.pad(raw.to(torch.bfloat16), (0, 16 - width), value=1.0)
+    torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
+    assert got[0, 0] == 1.0 and got[0, 1] == 1.0 + 4 * 2.0**-8  # ties to the even neighbour
+
+
+@needs_native
+def test_gather_refuses_blocks_it_cannot_read():
+    mean, std, dealing = torch.zeros(5), torch.ones(5), torch.arange(4)
+    with pytest.raises(ValueError, match="one N"):
+        kernels.gather_model_input_fp32([torch.zeros(4, 3), torch.zeros(5, 2)], mean, std, dealing)
+    with pytest.raises(ValueError, match="fp32 CPU"):
+        kernels.gather_model_input_fp32([torch.zeros(4, 3), torch.zeros(4, 2).double()], mean, std, dealing)
+    with pytest.raises(ValueError, match="must have 3 values"):
+        kernels.gather_model_input_fp32([torch.zeros(4, 3)], mean, std, dealing)
+    with pytest.raises(ValueError, match="at least one block"):
+        kernels.gather_model_input_fp32([], mean, std, dealing)
+    with pytest.raises(ValueError, match="1 to 1024 columns"):
+        kernels.gather_model_input_fp32(torch.zeros(4, 1025), torch.zeros(1025), torch.ones(1025), dealing)
+    columns = torch.zeros(5, 4).t()  # (4, 5) with column-major rows: copied, then read
+    got = kernels.gather_model_input_fp32([columns], mean, std, dealing)
+    assert torch.equal(got, torch.zeros(4, 5))
+
+
 def _model(propagation: str = "random_model", num_elites: int | None = None) -> DynamicsModel:
     gen = torch.Generator().manual_seed(9)
     obs_dim, action_dim = 6, 2
@@ -374,3 +439,53 @@ def test_a_native_noise_step_is_seeded_and_unbiased():
     target = torch.where(model.delta_mask, first - obs, first)
     z = (target - mean[member, 0]) / torch.exp(0.5 * logvar[member, 0])
     assert abs(z.mean().item()) < 0.05 and abs(z.std().item() - 1) < 0.05
+
+
+def test_halfcheetah_features_come_as_blocks_and_concatenate_to_the_transform():
+    """HalfCheetah's transform (drop obs[0], the angle obs[2] as sin and cos) as column blocks: the
+    model's raw input from them is the concatenation the transform and torch.cat give."""
+    from mbexplore.tasks.base import ObsFeatureBlocks
+    from mbexplore.tasks.halfcheetah import halfcheetah_feature_blocks, halfcheetah_obs_to_model_input
+
+    obs = torch.randn(9, 18, generator=torch.Generator().manual_seed(12)) * 4
+    want = torch.cat([obs[:, 1:2], torch.sin(obs[:, 2:3]), torch.cos(obs[:, 2:3]), obs[:, 3:]], dim=-1)
+    assert isinstance(halfcheetah_obs_to_model_input, ObsFeatureBlocks)
+    assert torch.equal(halfcheetah_obs_to_model_input(obs), want)
+    assert [b.shape[1] for b in halfcheetah_feature_blocks(obs)] == [1, 1, 1, 15]
+    assert "halfcheetah_feature_blocks" in repr(halfcheetah_obs_to_model_input)
+    model = DynamicsModel(GaussianEnsemble(24, 18, hidden_size=16, num_hidden_layers=1), 18, 6,
+                          halfcheetah_obs_to_model_input)
+    action = torch.rand(9, 6)
+    assert torch.equal(model.raw_input(obs, action), torch.cat([want, action], dim=-1))
+    blocks = model.raw_input_blocks(obs, action)
+    assert len(blocks) == 5 and blocks[-1] is action
+    identity = DynamicsModel(GaussianEnsemble(24, 18, hidden_size=16, num_hidden_layers=1), 18, 6, lambda o: o)
+    assert [b is t for b, t in zip(identity.raw_input_blocks(obs, action), (obs, action))] == [True, True]
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_a_native_step_on_feature_blocks_matches_the_torch_step(dtype):
+    """A dealt native step whose input comes from HalfCheetah's feature blocks against the same
+    model planning with torch's kernels (fp32) or the torch branch on the same forward (bf16)."""
+    from mbexplore.tasks.halfcheetah import halfcheetah_obs_to_model_input
+
+    if dtype == torch.bfloat16 and not kernels.amx_bf16_status().available:
+        pytest.skip(f"AMX kernel unavailable here: {kernels.amx_bf16_status().reason}")
+    gen = torch.Generator().manual_seed(13)
+    model = DynamicsModel(_ensemble(24, 18, 64, 2, seed=13), 18, 6, halfcheetah_obs_to_model_input,
+                          no_delta_dims=(0,))
+    model.normalizer.fit(torch.randn(500, 24, generator=gen) * 2 + 0.5)
+    model.set_planning_dtype(dtype)
+    model.native_noise = False
+    obs, action = torch.randn(403, 18, generator=gen) * 2, torch.rand(403, 6, generator=gen) * 2 - 1
+    assert model._kernel_deals(obs, action)
+    reference = copy.deepcopy(model)
+    if dtype == torch.float32:
+        reference.set_planning_dtype(torch.float32, kernel="torch")
+    else:
+        reference._kernel_deals = lambda obs, action: False  # the torch ops around the same AMX forward
+    with torch.inference_mode():
+        native, _ = model.step(obs, action, torch.Generator().manual_seed(3))
+        via_torch, _ = reference.step(obs, action, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(native, via_torch, rtol=1e-5, atol=1e-5)

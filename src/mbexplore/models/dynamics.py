@@ -212,7 +212,15 @@ class DynamicsModel(nn.Module):
 
     def raw_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Unnormalized model input: (N, O), (N, A) -> (N, I + A)."""
-        return torch.cat([self.obs_to_model_input(obs), action], dim=-1)
+        return torch.cat(self.raw_input_blocks(obs, action), dim=-1)
+
+    def raw_input_blocks(self, obs: torch.Tensor, action: torch.Tensor) -> list[torch.Tensor]:
+        """:meth:`raw_input` as column blocks to lay side by side, not yet concatenated: the task's
+        features (its :class:`~mbexplore.tasks.base.ObsFeatureBlocks`' blocks, or the whole
+        transform's output), then the action. (N, O), (N, A) -> [(N, w_i)], sum w_i = I + A."""
+        blocks = getattr(self.obs_to_model_input, "blocks", None)
+        features = blocks(obs) if blocks is not None else [self.obs_to_model_input(obs)]
+        return [*features, action]
 
     def model_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Normalized model input: (N, O), (N, A) -> (N, I + A)."""
@@ -404,8 +412,9 @@ class DynamicsModel(nn.Module):
         self, obs: torch.Tensor, action: torch.Tensor, assignment: torch.Tensor, generator: torch.Generator
     ) -> torch.Tensor:
         """:meth:`step`'s dealt branch with a native forward (AMX bf16 or AVX-512 fp32), in three
-        native calls instead of ~15 torch ops: the input normalized, dealt (and for bf16 rounded) in
-        one pass (``ensemble.gather_input``), the members' layers, and the
+        native calls instead of ~15 torch ops: the input's blocks (:meth:`raw_input_blocks`, read in
+        place) concatenated, normalized, dealt (and for bf16 rounded) in one pass
+        (``ensemble.gather_input``), the members' layers, and the
         clamp, the sample and the delta in one pass back to particle order
         (:func:`~mbexplore.models.kernels.sample_next_obs`). The dealing is drawn as in the torch
         branch; the noise in the sampling pass from one key drawn from ``generator``
@@ -414,7 +423,8 @@ class DynamicsModel(nn.Module):
         ensemble = self._planning_ensemble
         n, padded = obs.shape[0], assignment.numel()
         assignment = assignment.long()  # the torch branch takes int32 dealings too
-        h = ensemble.gather_input(self.raw_input(obs, action), self.normalizer.mean, self.normalizer.std, assignment)
+        h = ensemble.gather_input(self.raw_input_blocks(obs, action), self.normalizer.mean, self.normalizer.std,
+                                  assignment)
         mean, raw_logvar = ensemble.kernel_forward_padded(h.view(self.num_elites, padded // self.num_elites, -1),
                                                           self._elite_members())
         if self._draws_native_noise(obs):

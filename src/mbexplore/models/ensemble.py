@@ -498,10 +498,10 @@ class FoldedBiasEnsemble(_PlanningCopy):
         fp32 outputs, ``outputs=`` accepted)."""
         return self.uses_amx_kernel
 
-    def gather_input(self, raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+    def gather_input(self, raw: kernels.InputBlocks, mean: torch.Tensor, std: torch.Tensor,
                      assignment: torch.Tensor) -> torch.Tensor:
         """A dealt model step's first-layer input for :meth:`kernel_forward_padded`: (P, :attr:`input_width`)
-        bf16 (:func:`mbexplore.models.kernels.gather_model_input`)."""
+        bf16 from the raw input or its column blocks (:func:`mbexplore.models.kernels.gather_model_input`)."""
         return kernels.gather_model_input(raw, mean, std, assignment, self.input_width)
 
     def forward_unclamped(
@@ -682,10 +682,10 @@ class NativeFp32Ensemble(_PlanningCopy):
             weights, biases = [w[members] for w in weights], [b[members] for b in biases]
         return kernels.fp32_forward(h, weights, biases, self._widths, self._activation, self.out_size, out=outputs)
 
-    def gather_input(self, raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+    def gather_input(self, raw: kernels.InputBlocks, mean: torch.Tensor, std: torch.Tensor,
                      assignment: torch.Tensor) -> torch.Tensor:
-        """A dealt model step's normalized, dealt input: (P, in) fp32
-        (:func:`mbexplore.models.kernels.gather_model_input_fp32`)."""
+        """A dealt model step's normalized, dealt input: (P, in) fp32 from the raw input or its column
+        blocks (:func:`mbexplore.models.kernels.gather_model_input_fp32`)."""
         return kernels.gather_model_input_fp32(raw, mean, std, assignment)
 
     @property

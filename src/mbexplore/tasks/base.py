@@ -33,6 +33,28 @@ def identity_obs(obs: torch.Tensor) -> torch.Tensor:
     return obs
 
 
+class ObsFeatureBlocks:
+    """An observation transform whose features are column blocks laid side by side.
+
+    ``blocks(obs)`` returns the blocks, (N, w_i) each (slices of ``obs`` or new columns such
+    as ``sin(obs[:, 2:3])``); calling the transform concatenates them, (N, sum w_i). A dealt
+    model step on a native forward (``DynamicsModel.step``) reads the blocks where they are
+    instead (one pass that also normalizes and deals them), so the concatenation, which for
+    HalfCheetah's 4,000 planning particles cost more than the transform's sin and cos, is never
+    made in planning. Both give the same values.
+    """
+
+    def __init__(self, blocks: Callable[[torch.Tensor], list[torch.Tensor]]):
+        self.blocks = blocks
+        self.__doc__ = blocks.__doc__
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.cat(self.blocks(obs), dim=-1)
+
+    def __repr__(self) -> str:
+        return f"ObsFeatureBlocks({self.blocks.__qualname__})"
+
+
 def pickle_env_state(env: gym.Env) -> bytes:
     """Default snapshot of an environment for exact resume: the whole object.
 

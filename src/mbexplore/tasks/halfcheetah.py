@@ -21,7 +21,7 @@ from functools import partial
 
 import torch
 
-from mbexplore.tasks.base import RewardFn, Task, no_termination
+from mbexplore.tasks.base import ObsFeatureBlocks, RewardFn, Task, no_termination
 from mbexplore.tasks.mujoco_support import (
     INSTALL_HINT,
     load_mujoco_env_state,
@@ -36,9 +36,14 @@ VELOCITY_VARIANT_PATTERN = "velocity_<v>"
 _VELOCITY = re.compile(r"^velocity_([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)$")
 
 
-def halfcheetah_obs_to_model_input(obs: torch.Tensor) -> torch.Tensor:
-    """Drop obs[0], replace the angle obs[2] by sin, cos: (N, 18) -> (N, 18)."""
-    return torch.cat([obs[..., 1:2], torch.sin(obs[..., 2:3]), torch.cos(obs[..., 2:3]), obs[..., 3:]], dim=-1)
+def halfcheetah_feature_blocks(obs: torch.Tensor) -> list[torch.Tensor]:
+    """Drop obs[0], replace the angle obs[2] by sin, cos: (N, 18) -> blocks of 1, 1, 1 and 15 columns."""
+    angle = obs[..., 2:3]
+    return [obs[..., 1:2], torch.sin(angle), torch.cos(angle), obs[..., 3:]]
+
+
+halfcheetah_obs_to_model_input = ObsFeatureBlocks(halfcheetah_feature_blocks)
+"""(N, 18) -> (N, 18): :func:`halfcheetah_feature_blocks` side by side."""
 
 
 def halfcheetah_reward(action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:

@@ -7,14 +7,13 @@ Two native libraries:
   bias and activation fused; fp32 planning runs it,
   :class:`~mbexplore.models.ensemble.NativeFp32Ensemble`), :func:`soft_clamp` (the
   log-variance clamp in one pass), and the data passes of a dealt model step around a
-  native forward (:func:`gather_model_input` for fp32, :func:`sample_next_obs`; used by
-  ``DynamicsModel.step``);
+  native forward (:func:`gather_model_input` for bf16 and :func:`gather_model_input_fp32`,
+  :func:`sample_next_obs`; used by ``DynamicsModel.step``);
 * ``amx_bf16_layer.c``, for CPUs with AMX-BF16 and AVX512-BF16 as well
   (:func:`amx_bf16_status`): :func:`amx_bf16_forward` (the whole bf16 forward in one call:
   each hidden layer's matmul and activation fused, the output head's fp32 sums), which
   bf16 planning runs (:class:`~mbexplore.models.ensemble.FoldedBiasEnsemble`), its parts
-  one layer at a time (:func:`amx_bf16_layer`, :func:`amx_bf16_head`), and the bf16
-  input pass (:func:`gather_model_input` for bf16).
+  one layer at a time (:func:`amx_bf16_layer`, :func:`amx_bf16_head`).
 
 Each is compiled with the system C compiler (``$CC``, else ``cc``) into
 ``$MBEXPLORE_CACHE_DIR`` (default ``~/.cache/mbexplore``) the first time a process
@@ -33,6 +32,7 @@ import platform
 import shutil
 import subprocess
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -172,8 +172,8 @@ def _load_native() -> KernelStatus:
     library.mbx_soft_clamp.restype = None
     library.mbx_sample_step.argtypes = [ptr, ptr, i64, ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int]
     library.mbx_sample_step.restype = ctypes.c_int
-    library.mbx_gather_input_f32.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ctypes.c_int]
-    library.mbx_gather_input_f32.restype = ctypes.c_int
+    library.mbx_gather_input.argtypes = [ptr, i64, i64, i64, ptr, i64, ptr, ptr, ptr, ctypes.c_int, i64, ctypes.c_int]
+    library.mbx_gather_input.restype = ctypes.c_int
     library.mbx_fp32_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
                                          ptr, ptr, i64, i64]
     library.mbx_fp32_forward.restype = ctypes.c_int
@@ -221,8 +221,6 @@ def _try_load() -> KernelStatus:
     library.mbx_amx_forward.argtypes = [ptr, i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ctypes.c_int, ctypes.c_int,
                                         ptr, ptr, i64, i64]
     library.mbx_amx_forward.restype = ctypes.c_int
-    library.mbx_gather_input.argtypes = [ptr, i64, i64, ptr, i64, ptr, ptr, ptr, i64, ctypes.c_int]
-    library.mbx_gather_input.restype = ctypes.c_int
     _library = library
     return KernelStatus(True, "compiled and loaded", status.path, cpu_supported=True)
 
@@ -381,51 +379,55 @@ def soft_clamp(raw: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torc
     return out
 
 
-def gather_model_input(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, assignment: torch.Tensor,
+InputBlocks = torch.Tensor | Sequence[torch.Tensor]
+"""A model step's unnormalized input as column blocks laid side by side: (N, I) fp32, or (N, w_i)
+fp32 blocks whose widths sum to I (``DynamicsModel.raw_input_blocks``), read where they are."""
+
+MAX_GATHER_WIDTH = 1024  # MAX_GATHER_WIDTH in avx512_planning.c: the widest model input the gathers take
+
+
+def gather_model_input(blocks: InputBlocks, mean: torch.Tensor, std: torch.Tensor, assignment: torch.Tensor,
                        width: int) -> torch.Tensor:
-    """The first layer's bf16 input for a dealt model step, in one native pass (the AMX library).
+    """The AMX forward's bf16 first-layer input for a dealt model step, in one native pass.
 
-    raw: (N, I) fp32 unnormalized model inputs (``DynamicsModel.raw_input``); mean, std: (I,) or
-    (1, I), the normalizer's; assignment: (P,) int64, a dealing of the N particles padded to P
-    slots (``DynamicsModel.draw_assignment``). Returns (P, width) bf16: row j holds
-    ``(raw[p] - mean) / std`` for particle ``p = assignment[j]`` (zeros for a padding slot,
-    ``p >= N``), then 1.0 up to ``width`` (the folded bias's ones column), as the torch path's
-    normalize, zero padding, ``index_select`` and ``FoldedBiasEnsemble`` padding give it.
+    blocks: the (N, I) unnormalized model inputs (``DynamicsModel.raw_input``), or its column
+    blocks (:data:`InputBlocks`); mean, std: (I,) or (1, I), the normalizer's; assignment: (P,)
+    int64, a dealing of the N particles padded to P slots (``DynamicsModel.draw_assignment``).
+    Returns (P, width) bf16: row j holds ``(raw[p] - mean) / std`` for particle ``p =
+    assignment[j]`` (zeros for a padding slot, ``p >= N``), rounded as torch rounds to bf16, then 1.0
+    up to ``width`` (the folded bias's ones column), as the torch path's concatenation, normalize,
+    zero padding, ``index_select`` and ``FoldedBiasEnsemble`` padding give it.
     """
-    if _library is None:
-        raise RuntimeError("the AMX kernel is not loaded (see amx_bf16_status())")
-    raw, mean, std, assignment = _gather_inputs(raw, mean, std, assignment, width)
-    rows, in_size = raw.shape
-    out = torch.empty(assignment.numel(), width, dtype=torch.bfloat16)
-    code = _library.mbx_gather_input(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),
-                                     mean.data_ptr(), std.data_ptr(), out.data_ptr(), width, torch.get_num_threads())
-    if code == -3:
-        raise ValueError(f"assignment values must be slots in [0, {assignment.numel()})")
-    return out
+    return _gather(blocks, mean, std, assignment, width)
 
 
-def gather_model_input_fp32(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+def gather_model_input_fp32(blocks: InputBlocks, mean: torch.Tensor, std: torch.Tensor,
                             assignment: torch.Tensor) -> torch.Tensor:
-    """:func:`gather_model_input` for :func:`fp32_forward` (the AVX-512 library): (P, I) fp32, row j
-    ``(raw[p] - mean) / std`` for ``p = assignment[j]``, zeros for a padding slot; no ones column
-    (the fp32 forward adds its biases itself)."""
+    """:func:`gather_model_input` for :func:`fp32_forward`: (P, I) fp32, row j ``(raw[p] - mean) / std``
+    for ``p = assignment[j]``, zeros for a padding slot; no ones column (the fp32 forward adds its
+    biases itself)."""
+    return _gather(blocks, mean, std, assignment, None)
+
+
+def _gather(blocks: InputBlocks, mean: torch.Tensor, std: torch.Tensor, assignment: torch.Tensor,
+            bf16_width: int | None) -> torch.Tensor:
+    """Both gathers: checked arguments to one mbx_gather_input call (bf16 out with a width, else fp32)."""
     _need_native()
-    raw, mean, std, assignment = _gather_inputs(raw, mean, std, assignment, raw.shape[-1] if raw.dim() else 0)
-    rows, in_size = raw.shape
-    out = torch.empty(assignment.numel(), in_size, dtype=torch.float32)
-    code = _native.mbx_gather_input_f32(raw.data_ptr(), rows, in_size, assignment.data_ptr(), assignment.numel(),
-                                        mean.data_ptr(), std.data_ptr(), out.data_ptr(), torch.get_num_threads())
-    if code == -3:
-        raise ValueError(f"assignment values must be slots in [0, {assignment.numel()})")
-    return out
-
-
-def _gather_inputs(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, assignment: torch.Tensor,
-                   width: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The gathers' arguments checked and made contiguous fp32 / int64."""
-    if raw.dim() != 2 or raw.dtype != torch.float32 or raw.device.type != "cpu" or not raw.shape[1] <= width:
-        raise ValueError(f"raw must be fp32 CPU (N, I) with I <= {width} (got {tuple(raw.shape)}, {raw.dtype})")
-    rows, in_size = raw.shape
+    blocks = [blocks] if isinstance(blocks, torch.Tensor) else list(blocks)
+    if not blocks:
+        raise ValueError("the model input needs at least one block of columns")
+    rows = blocks[0].shape[0] if blocks[0].dim() == 2 else -1
+    for i, block in enumerate(blocks):
+        if block.dim() != 2 or block.dtype != torch.float32 or block.device.type != "cpu" or block.shape[0] != rows:
+            raise ValueError(f"the model input's blocks must be fp32 CPU (N, w) tensors with one N (block {i}: "
+                             f"{tuple(block.shape)}, {block.dtype}, {block.device})")
+        if block.shape[1] > 1 and block.stride(1) != 1:
+            blocks[i] = block.contiguous()
+    in_size = sum(block.shape[1] for block in blocks)
+    if not 0 < in_size <= MAX_GATHER_WIDTH:
+        raise ValueError(f"the model input must have 1 to {MAX_GATHER_WIDTH} columns (got {in_size})")
+    if bf16_width is not None and in_size > bf16_width:
+        raise ValueError(f"the model input has {in_size} columns, more than the width {bf16_width}")
     if assignment.dtype != torch.int64 or assignment.dim() != 1 or assignment.device.type != "cpu":
         raise ValueError("assignment must be a 1-d int64 CPU tensor")
     if assignment.numel() < rows:
@@ -436,7 +438,23 @@ def _gather_inputs(raw: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, ass
     std = std.detach().reshape(-1).float().contiguous()
     if mean.numel() != in_size or std.numel() != in_size:
         raise ValueError(f"mean and std must have {in_size} values")
-    return raw.contiguous(), mean, std, assignment.contiguous()
+    assignment = assignment.contiguous()
+    table = (ctypes.c_int64 * (3 * len(blocks)))(
+        *[value for block in blocks for value in (block.data_ptr(), block.stride(0), block.shape[1])])
+    padded = assignment.numel()
+    if bf16_width is None:
+        out = torch.empty(padded, in_size, dtype=torch.float32)
+    else:
+        out = torch.empty(padded, bf16_width, dtype=torch.bfloat16)
+    code = _native.mbx_gather_input(table, len(blocks), rows, in_size, assignment.data_ptr(), padded,
+                                    mean.data_ptr(), std.data_ptr(), out.data_ptr(), int(bf16_width is not None),
+                                    bf16_width or 0, torch.get_num_threads())
+    if code == -3:
+        raise ValueError(f"assignment values must be slots in [0, {padded})")
+    if code == -4:  # checked above: a layout the kernel would misread
+        raise AssertionError(f"mbx_gather_input refused the blocks' layout ({len(blocks)} blocks, {in_size} columns)")
+    _check(code, "the model input's gather could not allocate its table of column blocks")
+    return out
 
 
 def _need_native() -> None:

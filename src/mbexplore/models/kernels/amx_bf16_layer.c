@@ -74,44 +74,6 @@ static inline __m512 silu16(__m512 x) {
     return _mm512_mul_ps(x, _mm512_rcp14_ps(d));
 }
 
-/*
- * The planner's model input for one model step, dealt to the members (DynamicsModel.step):
- * out[j] = bf16((raw[p] - mean) / std) with p = assignment[j], then 1.0 in columns [in_size, k)
- * (the folded bias's ones column; the columns after it meet zero weights). A padding slot
- * (p >= n) gets zeros before its ones, as the torch path's zero rows. raw: (n, in_size), out:
- * (padded, k) contiguous, in_size <= k. Returns -3 if an assignment value is outside [0, padded).
- */
-int mbx_gather_input(const float *raw, int64_t n, int64_t in_size, const int64_t *assignment, int64_t padded,
-                     const float *mean, const float *std, uint16_t *out, int64_t k, int threads) {
-    int bad = 0;
-#pragma omp parallel for num_threads(padded * k >= 16384 ? threads : 1) schedule(static)
-    for (int64_t j = 0; j < padded; j++) {
-        int64_t p = assignment[j];
-        if (p < 0 || p >= padded) { /* not a slot of the dealing: refused, the row written as padding */
-#pragma omp atomic write
-            bad = 1;
-            p = n;
-        }
-        uint16_t *row = out + j * k;
-        for (int64_t c0 = 0; c0 < k; c0 += 16) {
-            const int64_t width = k - c0 < 16 ? k - c0 : 16;
-            const int64_t inside = in_size - c0 <= 0 ? 0 : (in_size - c0 < 16 ? in_size - c0 : 16);
-            const __mmask16 in_mask = (__mmask16)((1u << inside) - 1u);
-            __m512 v = _mm512_setzero_ps();
-            if (p < n && inside) {
-                /* the same fp32 subtraction and division as Normalizer.normalize */
-                v = _mm512_div_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(in_mask, raw + p * in_size + c0),
-                                                _mm512_maskz_loadu_ps(in_mask, mean + c0)),
-                                  _mm512_mask_loadu_ps(_mm512_set1_ps(1.0f), in_mask, std + c0));
-            }
-            v = _mm512_mask_mov_ps(_mm512_set1_ps(1.0f), in_mask, v);
-            __m256i b = (__m256i)_mm512_cvtneps_pbh(v);
-            _mm256_mask_storeu_epi16(row + c0, (__mmask16)((1u << width) - 1u), b);
-        }
-    }
-    return bad ? -3 : 0; /* -3: an assignment value outside [0, padded) */
-}
-
 static inline __m512 activate(__m512 v, int act) {
     if (act == ACT_SILU) return silu16(v);
     if (act == ACT_RELU) return _mm512_max_ps(_mm512_setzero_ps(), v); /* NaN (the second operand) stays NaN */

@@ -295,16 +295,77 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
     return 0;
 }
 
+/* fp32 to bf16, rounded to nearest even, NaN to 0x7FC0: torch's conversion (c10::BFloat16), in integer
+ * operations (this library is built without AVX512-BF16). */
+static inline __m256i round_to_bf16(__m512 v) {
+    const __m512i bits = _mm512_castps_si512(v);
+    const __m512i odd = _mm512_and_si512(_mm512_srli_epi32(bits, 16), _mm512_set1_epi32(1));
+    __m512i rounded = _mm512_srli_epi32(_mm512_add_epi32(bits, _mm512_add_epi32(odd, _mm512_set1_epi32(0x7FFF))), 16);
+    rounded = _mm512_mask_mov_epi32(rounded, _mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q), _mm512_set1_epi32(0x7FC0));
+    return _mm512_cvtepi32_epi16(rounded);
+}
+
+enum { MAX_GATHER_WIDTH = 1024 };
+/* How many rows ahead the gathers prefetch the particles' rows. In a planning step they come from L3 or
+ * memory (the forward between two steps evicts them) in the dealing's random order: without the
+ * prefetch, 4,000 rows took 120 us after a forward, against 54 us with the rows in cache. */
+enum { GATHER_AHEAD = 16 };
+
+/* Where a 16-column chunk of the model input takes some of its lanes from one column block: lane l in
+ * `mask` reads row p's value at base + p * stride + l - offset (offset: the block's first column less the
+ * chunk's). The lanes are loaded straight into the chunk's register: assembling a row in a buffer
+ * instead made each row wait on masked stores that cannot forward to the next load (3x slower). */
+typedef struct {
+    const float *base;
+    int64_t stride, offset;
+    __mmask16 mask;
+} chunk_lanes;
+
 /*
- * The first layer's fp32 input for a dealt model step (DynamicsModel.step): out[j] = (raw[p] - mean) / std
- * with p = assignment[j], zeros for a padding slot (p >= n), as the torch path's normalize, zero
- * padding and index_select give it. raw: (n, in_size), out: (padded, in_size), contiguous.
- * Returns -3 if an assignment value is outside [0, padded) (that row written as padding).
+ * The first layer's input for a dealt model step (DynamicsModel.step) in one pass: row j of out is
+ * (x[p] - mean) / std for particle p = assignment[j], zeros for a padding slot (p >= n), as the torch
+ * path's normalize, zero padding and index_select give it. x[p] is row p of the column `blocks` laid
+ * side by side (the task's observation features, then the action: DynamicsModel.raw_input without
+ * its torch.cat), read where they are. blocks: n_blocks triples (address, row stride in floats,
+ * width) of fp32 (n, width) arrays with contiguous rows, widths summing to in_size (<= MAX_GATHER_WIDTH).
+ * bf16 = 0: out is (padded, in_size) fp32, fp32_forward's input. bf16 = 1: out is (padded, k) bf16
+ * (rounded as torch rounds), 1.0 in the columns [in_size, k) (the folded bias's ones column; the
+ * columns after it meet zero weights), the AMX forward's input.
+ * Returns -3 if an assignment value is outside [0, padded) (that row written as padding), -4 if
+ * in_size is 0, above MAX_GATHER_WIDTH or above k, or the widths do not sum to it; -1 when out of memory.
  */
-int mbx_gather_input_f32(const float *raw, int64_t n, int64_t in_size, const int64_t *assignment, int64_t padded,
-                         const float *mean, const float *std, float *out, int threads) {
+int mbx_gather_input(const int64_t *blocks, int64_t n_blocks, int64_t n, int64_t in_size, const int64_t *assignment,
+                     int64_t padded, const float *mean, const float *std, void *out, int bf16, int64_t k, int threads) {
+    const int64_t width = bf16 ? k : in_size;
+    if (in_size <= 0 || in_size > MAX_GATHER_WIDTH || in_size > width || n_blocks <= 0) return -4;
+    const int64_t chunks = (in_size + 15) / 16;
+    /* each chunk's sources, chunk c's at lanes[first[c] .. first[c + 1]); at most chunks + n_blocks - 1 */
+    chunk_lanes *lanes = (chunk_lanes *)malloc((size_t)(chunks + n_blocks) * sizeof(chunk_lanes));
+    int64_t *first = (int64_t *)malloc((size_t)(chunks + 1) * sizeof(int64_t));
+    if (!lanes || !first) {
+        free(lanes), free(first);
+        return -1;
+    }
+    int64_t used = 0, column = 0;
+    for (int64_t c = 0; c < chunks; c++) {
+        first[c] = used;
+        for (int64_t i = 0, at = 0; i < n_blocks; at += blocks[3 * i + 2], i++) {
+            const int64_t lo = at > 16 * c ? at : 16 * c, end = at + blocks[3 * i + 2];
+            const int64_t hi = end < 16 * c + 16 ? end : 16 * c + 16;
+            if (lo >= hi) continue;
+            const uint32_t span = ((1u << (hi - lo)) - 1u) << (lo - 16 * c);
+            lanes[used++] = (chunk_lanes){(const float *)(intptr_t)blocks[3 * i], blocks[3 * i + 1], at - 16 * c,
+                                          (__mmask16)span};
+        }
+    }
+    first[chunks] = used;
+    for (int64_t i = 0; i < n_blocks; i++) column += blocks[3 * i + 2];
+    if (column != in_size) {
+        free(lanes), free(first);
+        return -4;
+    }
     int bad = 0;
-#pragma omp parallel for num_threads(padded * in_size >= 16384 ? threads : 1) schedule(static)
+#pragma omp parallel for num_threads(padded * width >= 16384 ? threads : 1) schedule(static)
     for (int64_t j = 0; j < padded; j++) {
         int64_t p = assignment[j];
         if (p < 0 || p >= padded) {
@@ -312,17 +373,43 @@ int mbx_gather_input_f32(const float *raw, int64_t n, int64_t in_size, const int
             bad = 1;
             p = n;
         }
-        for (int64_t c0 = 0; c0 < in_size; c0 += 16) {
-            const int64_t left = in_size - c0;
-            const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+        if (j + GATHER_AHEAD < padded) { /* the rows read GATHER_AHEAD rows from now: the dealing's order is random */
+            const int64_t q = assignment[j + GATHER_AHEAD];
+            if (q >= 0 && q < n)
+                for (int64_t i = 0; i < n_blocks; i++) {
+                    const char *row = (const char *)((const float *)(intptr_t)blocks[3 * i] + q * blocks[3 * i + 1]);
+                    _mm_prefetch(row, _MM_HINT_T0);
+                    if (blocks[3 * i + 2] > 1) _mm_prefetch(row + 4 * blocks[3 * i + 2] - 4, _MM_HINT_T0);
+                }
+        }
+        for (int64_t c = 0; c < chunks; c++) {
+            const int64_t c0 = 16 * c, inside = in_size - c0 < 16 ? in_size - c0 : 16;
+            const __mmask16 in_mask = (__mmask16)((1u << inside) - 1u);
             __m512 v = _mm512_setzero_ps();
-            if (p < n) /* the same fp32 subtraction and division as Normalizer.normalize */
-                v = _mm512_div_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, raw + p * in_size + c0),
-                                                _mm512_maskz_loadu_ps(m, mean + c0)),
-                                  _mm512_mask_loadu_ps(_mm512_set1_ps(1.0f), m, std + c0));
-            _mm512_mask_storeu_ps(out + j * in_size + c0, m, v);
+            if (p < n) {
+                __m512 x = _mm512_setzero_ps();
+                for (int64_t s = first[c]; s < first[c + 1]; s++) /* lanes masked off are never read */
+                    x = _mm512_mask_loadu_ps(x, lanes[s].mask,
+                                             (const char *)(lanes[s].base + p * lanes[s].stride) - 4 * lanes[s].offset);
+                /* the same fp32 subtraction and division as Normalizer.normalize */
+                v = _mm512_div_ps(_mm512_sub_ps(x, _mm512_maskz_loadu_ps(in_mask, mean + c0)),
+                                  _mm512_mask_loadu_ps(_mm512_set1_ps(1.0f), in_mask, std + c0));
+            }
+            const int64_t left = width - c0 < 16 ? width - c0 : 16;
+            const __mmask16 store = (__mmask16)((1u << left) - 1u);
+            if (bf16)
+                _mm256_mask_storeu_epi16((uint16_t *)out + j * k + c0, store,
+                                         round_to_bf16(_mm512_mask_mov_ps(_mm512_set1_ps(1.0f), in_mask, v)));
+            else
+                _mm512_mask_storeu_ps((float *)out + j * in_size + c0, store, v);
+        }
+        for (int64_t c0 = 16 * chunks; c0 < width; c0 += 16) { /* past the input: bf16 ones */
+            const int64_t left = width - c0 < 16 ? width - c0 : 16;
+            _mm256_mask_storeu_epi16((uint16_t *)out + j * k + c0, (__mmask16)((1u << left) - 1u),
+                                     _mm256_set1_epi16(0x3F80));
         }
     }
+    free(lanes), free(first);
     return bad ? -3 : 0;
 }
 
