@@ -489,3 +489,52 @@ def test_a_native_step_on_feature_blocks_matches_the_torch_step(dtype):
         native, _ = model.step(obs, action, torch.Generator().manual_seed(3))
         via_torch, _ = reference.step(obs, action, torch.Generator().manual_seed(3))
     torch.testing.assert_close(native, via_torch, rtol=1e-5, atol=1e-5)
+
+
+def _exact_sample(mean, raw, dealing, noise, obs, delta, low, high):
+    """DynamicsModel.step's sampling for a dealing in float64 (the soft clamp, the sample, the
+    delta), each value's standard-deviation term |sd z|, and its clamped log-variance."""
+    from mbexplore.models.ensemble import soft_clamp_logvar
+
+    slot = torch.empty_like(dealing).index_copy_(0, dealing, torch.arange(dealing.numel()))[:obs.shape[0]]
+    logvar = soft_clamp_logvar(raw[slot].double(), low.double(), high.double())
+    sd = torch.exp(0.5 * logvar)
+    prediction = mean[slot].double() + sd * noise.double()
+    return torch.where(delta, obs.double() + prediction, prediction), (sd * noise.double()).abs(), logvar
+
+
+@needs_native
+@pytest.mark.parametrize("out_size,low,high,ulps", [
+    (4, -10.0, 0.5, 4),   # cart-pole's rows, the closed-form standard deviation
+    (18, -10.0, 0.5, 4),  # half-cheetah's: rows across 16-value vectors and 16-particle blocks
+    (7, -60.0, 0.5, 32),  # high - low past 40: the clamp's own formula (its softplus series)
+])
+def test_sampling_pass_is_the_exact_sample_to_a_few_ulp(out_size, low, high, ulps):
+    """The pass against the same sample in float64, for a padded dealing of a particle count that
+    leaves a short last block, raw log-variances far past both bounds, infinite and NaN: each
+    value within ``ulps`` units in the last place of its sd * z term (torch's fp32
+    exp(0.5 clamp(raw)) is within 5 of the exact standard deviation, the closed form's within 3),
+    widened by the log-variance's own fp32 rounding (|logvar| / 2 ulp of sd), plus the fp32
+    rounding of the sums."""
+    gen = torch.Generator().manual_seed(out_size)
+    particles = 1003
+    group = -(-particles // 5)
+    dealing = torch.cat([torch.randperm(particles, generator=gen), torch.arange(particles, 5 * group)])
+    dealing = dealing[torch.randperm(dealing.numel(), generator=gen)]
+    mean = torch.randn(dealing.numel(), out_size, generator=gen)
+    raw = torch.randn(dealing.numel(), out_size, generator=gen) * 8 - 3
+    raw.view(-1)[:4] = torch.tensor([float("inf"), -float("inf"), float("nan"), 1e30])
+    obs, noise = torch.randn(particles, out_size, generator=gen), torch.randn(particles, out_size, generator=gen)
+    delta = torch.rand(out_size, generator=gen) < 0.7
+    lo, hi = torch.full((out_size,), low), torch.full((out_size,), high)
+    got = kernels.sample_next_obs(mean, raw, dealing, noise, obs, delta, lo, hi).double()
+    want, sd_term, logvar = _exact_sample(mean, raw, dealing, noise, obs, delta, lo, hi)
+    eps = torch.finfo(torch.float32).eps
+    slot = torch.empty_like(dealing).index_copy_(0, dealing, torch.arange(dealing.numel()))[:particles]
+    sums = mean[slot].double().abs() + torch.where(delta, obs.double().abs(), 0.0) + want.abs()
+    assert torch.isnan(got).sum() == torch.isnan(want).sum() == 1
+    assert torch.isnan(got).eq(torch.isnan(want)).all()
+    finite = ~torch.isnan(want)
+    error = (got - want).abs()[finite]
+    bound = ulps * eps * sd_term * (1 + 0.5 * logvar.abs()) + eps * sums
+    assert (error <= bound[finite]).all(), (error / bound[finite]).max()

@@ -222,18 +222,38 @@ void mbx_normal_fill(const uint64_t *key_at, float *out, int64_t n, int threads)
     }
 }
 
+/* exp(0.5 soft_clamp(raw)), the standard deviation a model step samples with, in closed form: with
+ * l = hi - softplus(hi - raw) and logvar = lo + softplus(l - lo) (soft_clamp16),
+ *     exp(logvar / 2) = exp(lo / 2) sqrt(1 + exp(l - lo)) = exp(lo / 2) sqrt(1 + exp(hi - lo) / (1 + exp(hi - raw))),
+ * one exp, a reciprocal and a square root instead of three exps and two logarithms' series (the
+ * sampling pass's costliest part). half_lo_exp = exp(lo / 2) and span_exp = exp(hi - lo) per lane
+ * (the caller takes soft_clamp16 unless hi - lo <= 40 and lo >= -160, where neither overflows or
+ * underflows). raw = +-inf gives the clamp's limits, NaN stays
+ * NaN. Within a few units in the last place of exp16(0.5 soft_clamp16(raw)). */
+static inline __m512 clamped_std16(__m512 raw, __m512 hi, __m512 half_lo_exp, __m512 span_exp) {
+    const __m512 one = _mm512_set1_ps(1.0f);
+    /* exp(hi - raw) at most e^80, so d and 1 / d stay normal (an infinite d made the Newton step
+     * inf * 0); past it span_exp / d < e^(40 - 80) is lost against 1 in any case */
+    const __m512 d = _mm512_add_ps(one, exp16(_mm512_min_ps(_mm512_set1_ps(80.0f), _mm512_sub_ps(hi, raw))));
+    __m512 r = _mm512_rcp14_ps(d);
+    r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f))); /* one Newton step: ~1 ulp */
+    return _mm512_mul_ps(half_lo_exp, _mm512_sqrt_ps(_mm512_fmadd_ps(span_exp, r, one)));
+}
+
 /*
  * The sampling half of a model step (DynamicsModel.step, random or fixed dealing), in one pass:
  * for particle p, dealt to grouped row j (assignment[j] = p),
- *     logvar = soft_clamp(raw[j]),  prediction = mean[j] + exp(0.5 logvar) * noise[p],
+ *     prediction = mean[j] + exp(0.5 soft_clamp(raw[j])) * noise[p],
  *     next[p] = obs[p] + prediction where delta_mask, else prediction,
- * the torch path's operations in its order (exp differs by < 1e-7 relative). mean, raw:
+ * the torch path's operations but for the standard deviation's rounding (clamped_std16, within a
+ * few units in the last place; soft_clamp16 and exp16 where exp(hi - lo) overflows fp32). mean, raw:
  * (padded, out_size) grouped rows; noise, obs, next: (n, out_size) particles, contiguous; noise
  * NULL: value i of the particles' flat order draws normal i of *noise_key (mbx_normal_fill).
- * The values are taken 16 at a time in the particles' flat order, the grouped rows' values
- * gathered (the planner's 4-value rows would fill a quarter of a vector each). Needs
- * lcm(out_size, 16) <= 4096 and padded * out_size < 2^31. Returns -1 when out of memory, -3 when the
- * assignment is not a dealing (a value outside [0, padded), or a particle given no row or two).
+ * Each thread takes 16 particles at a time: it copies their grouped rows into two buffers (and
+ * prefetches the next 16's, which the dealing scatters over the outputs), then works through their
+ * 16 x out_size values 16 at a time. Needs lcm(out_size, 16) <= 4096 and padded * out_size < 2^31.
+ * Returns -1 when out of memory, -3 when the assignment is not a dealing (a value outside
+ * [0, padded), or a particle given no row or two).
  */
 int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const int64_t *assignment,
                     int64_t padded, int64_t n, const float *noise, const uint64_t *noise_key, const float *obs,
@@ -259,40 +279,76 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
         free(slot);
         return -3;
     }
-    int32_t particle_of[MAX_PERIOD] __attribute__((aligned(64))), column_of[MAX_PERIOD] __attribute__((aligned(64)));
     float lo_rep[MAX_PERIOD] __attribute__((aligned(64))), hi_rep[MAX_PERIOD] __attribute__((aligned(64)));
+    float half_lo_exp[MAX_PERIOD] __attribute__((aligned(64))), span_exp[MAX_PERIOD] __attribute__((aligned(64)));
     uint16_t delta_of[MAX_PERIOD / 16]; /* one mask per 16-value phase */
     repeat_bounds(lo, hi, out_size, period, lo_rep, hi_rep);
-    for (int64_t i = 0; i < period; i++) particle_of[i] = (int32_t)(i / out_size), column_of[i] = (int32_t)(i % out_size);
+    int closed_form = 1;
+    for (int64_t i = 0; i < period; i += 16) {
+        const __m512 l = _mm512_load_ps(lo_rep + i), h = _mm512_load_ps(hi_rep + i);
+        _mm512_store_ps(half_lo_exp + i, exp16(_mm512_mul_ps(l, _mm512_set1_ps(0.5f))));
+        _mm512_store_ps(span_exp + i, exp16(_mm512_sub_ps(h, l)));
+    }
+    for (int64_t i = 0; i < period; i++) /* (exp16 saturates: check the arguments) */
+        if (!(hi_rep[i] - lo_rep[i] <= 40.0f && lo_rep[i] >= -160.0f)) closed_form = 0;
     for (int64_t ph = 0; ph < period / 16; ph++) {
         uint16_t m = 0;
         for (int i = 0; i < 16; i++) m |= (uint16_t)((delta_mask[(16 * ph + i) % out_size] ? 1u : 0u) << i);
         delta_of[ph] = m;
     }
-    const __m512i stride = _mm512_set1_epi32((int32_t)out_size);
-    const int64_t vectors = (total + 15) / 16;
+    const int64_t blocks = (n + 15) / 16, chunks = (out_size + 15) / 16;
     const uint64_t key = noise ? 0 : *noise_key;
     const uint32_t key_lo = (uint32_t)key, key_hi = (uint32_t)(key >> 32);
-#pragma omp parallel for num_threads(total >= 8192 ? threads : 1) schedule(static)
-    for (int64_t v = 0; v < vectors; v++) {
-        const int64_t f = 16 * v, left = total - f, phase = f % period;
-        const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
-        const __m512i particle = _mm512_add_epi32(_mm512_set1_epi32((int32_t)((f - phase) / out_size)),
-                                                  _mm512_load_si512((const void *)(particle_of + phase)));
-        const __m512i row = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, particle, slot, 4);
-        const __m512i at = _mm512_add_epi32(_mm512_mullo_epi32(row, stride),
-                                            _mm512_load_si512((const void *)(column_of + phase)));
-        const __m512 mu = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, at, mean, 4);
-        const __m512 r = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, at, raw, 4);
-        const __m512 logvar = soft_clamp16(r, _mm512_load_ps(lo_rep + phase), _mm512_load_ps(hi_rep + phase));
-        const __m512 sd = exp16(_mm512_mul_ps(logvar, _mm512_set1_ps(0.5f)));
-        const __m512 z = noise ? _mm512_maskz_loadu_ps(m, noise + f) : normal16(f, key_lo, key_hi);
-        const __m512 prediction = _mm512_add_ps(mu, _mm512_mul_ps(sd, z));
-        const __m512 with_obs = _mm512_add_ps(_mm512_maskz_loadu_ps(m, obs + f), prediction);
-        _mm512_mask_storeu_ps(next + f, m, _mm512_mask_mov_ps(prediction, (__mmask16)delta_of[phase / 16], with_obs));
+    int failed = 0;
+#pragma omp parallel num_threads(total >= 8192 ? threads : 1)
+    {
+        /* 16 particles' grouped rows, side by side in particle order (16 x out_size values: whole vectors) */
+        float *mu_rows = (float *)aligned_alloc(64, (size_t)(16 * out_size * 2 * sizeof(float) + 63) / 64 * 64);
+        float *raw_rows = mu_rows + 16 * out_size;
+        if (!mu_rows) {
+#pragma omp atomic write
+            failed = 1;
+        }
+#pragma omp for schedule(static)
+        for (int64_t b = 0; b < blocks; b++) {
+            if (!mu_rows) continue;
+            const int64_t p0 = 16 * b, count = n - p0 < 16 ? n - p0 : 16;
+            for (int64_t i = 0; i < 16 && p0 + 16 + i < n; i++) { /* the next block's rows */
+                const float *m_row = mean + (int64_t)slot[p0 + 16 + i] * out_size, *r_row = raw + (m_row - mean);
+                _mm_prefetch((const char *)m_row, _MM_HINT_T0), _mm_prefetch((const char *)r_row, _MM_HINT_T0);
+                _mm_prefetch((const char *)(m_row + out_size - 1), _MM_HINT_T0);
+                _mm_prefetch((const char *)(r_row + out_size - 1), _MM_HINT_T0);
+            }
+            for (int64_t i = 0; i < count; i++) {
+                const int64_t row = (int64_t)slot[p0 + i] * out_size;
+                for (int64_t c = 0; c < chunks; c++) {
+                    const int64_t left = out_size - 16 * c;
+                    const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+                    _mm512_mask_storeu_ps(mu_rows + i * out_size + 16 * c, m, _mm512_maskz_loadu_ps(m, mean + row + 16 * c));
+                    _mm512_mask_storeu_ps(raw_rows + i * out_size + 16 * c, m, _mm512_maskz_loadu_ps(m, raw + row + 16 * c));
+                }
+            }
+            const int64_t values = count * out_size, f0 = p0 * out_size; /* f0: a multiple of the period */
+            for (int64_t v = 0; 16 * v < values; v++) {
+                const int64_t f = f0 + 16 * v, left = values - 16 * v, phase = (16 * v) % period;
+                const __mmask16 m = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
+                const __m512 mu = _mm512_maskz_load_ps(m, mu_rows + 16 * v);
+                const __m512 r = _mm512_maskz_load_ps(m, raw_rows + 16 * v);
+                const __m512 sd = closed_form
+                    ? clamped_std16(r, _mm512_load_ps(hi_rep + phase), _mm512_load_ps(half_lo_exp + phase),
+                                    _mm512_load_ps(span_exp + phase))
+                    : exp16(_mm512_mul_ps(soft_clamp16(r, _mm512_load_ps(lo_rep + phase), _mm512_load_ps(hi_rep + phase)),
+                                          _mm512_set1_ps(0.5f)));
+                const __m512 z = noise ? _mm512_maskz_loadu_ps(m, noise + f) : normal16(f, key_lo, key_hi);
+                const __m512 prediction = _mm512_add_ps(mu, _mm512_mul_ps(sd, z));
+                const __m512 with_obs = _mm512_add_ps(_mm512_maskz_loadu_ps(m, obs + f), prediction);
+                _mm512_mask_storeu_ps(next + f, m, _mm512_mask_mov_ps(prediction, (__mmask16)delta_of[phase / 16], with_obs));
+            }
+        }
+        free(mu_rows);
     }
     free(slot);
-    return 0;
+    return failed ? -1 : 0;
 }
 
 /* fp32 to bf16, rounded to nearest even, NaN to 0x7FC0: torch's conversion (c10::BFloat16), in integer
