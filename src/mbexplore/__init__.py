@@ -10,6 +10,7 @@ The Python API in one place::
     from mbexplore import ExperimentConfig, Task, load_config, train
 """
 
+from mbexplore import _torch_workarounds  # noqa: F401  (first: applied before anything runs on torch's threads)
 from mbexplore.config import ConfigError, ExperimentConfig, load_config
 from mbexplore.runner.api import resume_run, start_run, train
 from mbexplore.runner.loop import RunInterrupted
