@@ -364,3 +364,18 @@ def test_inference_forward_with_a_narrow_head_equals_the_training_forward(out_si
     for got, want in [*zip(planned, reference), *zip(sub_planned, sub_reference)]:
         assert got.shape == want.shape
         torch.testing.assert_close(got, want.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_a_copy_made_under_inference_mode_runs_its_row_block_forward():
+    """Parameters deep-copied inside inference mode are inference tensors, which keep no version
+    counter: the row-block weight cache keys them by storage alone instead of failing."""
+    import copy
+
+    ensemble = GaussianEnsemble(5, 4, hidden_size=32, num_hidden_layers=2)
+    x = torch.randn(5, 3000, 5, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        twin = copy.deepcopy(ensemble)
+        assert twin.head.weight.is_inference()
+        want = ensemble(x)
+        got = twin(x)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)

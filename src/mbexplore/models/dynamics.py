@@ -33,6 +33,7 @@ from mbexplore.models.ensemble import (
     GaussianEnsemble,
     NativeFp32Ensemble,
     _warn_kernel_fallback,
+    storage_versions,
 )
 from mbexplore.models.normalizer import Normalizer
 from mbexplore.tasks.base import ObsTransform
@@ -140,8 +141,7 @@ class DynamicsModel(nn.Module):
     def _weights_key(self) -> tuple:
         """The parameters' storage and version counters (a new dtype or kernel goes through
         set_planning_dtype, new parameter tensors through _apply or a load, both weights_changed)."""
-        # Inference tensors (a model made under inference_mode) keep no version counter.
-        return tuple((p.data_ptr(), -1 if p.is_inference() else p._version) for p in self._planning_params)
+        return storage_versions(self._planning_params)
 
     def _build_planning_copy(self) -> None:
         self._planning_copy.clear()

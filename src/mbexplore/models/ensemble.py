@@ -133,6 +133,13 @@ class MemberBlockWeights:
         self._repeated.clear()
 
 
+def storage_versions(tensors) -> tuple:
+    """Each tensor's (storage address, version counter): a key that changes when one is replaced or
+    changed in place. Inference tensors (parameters made under ``torch.inference_mode``, as a
+    model deep-copied inside the planner's) keep no counter: -1, so only their replacement shows."""
+    return tuple((t.data_ptr(), -1 if t.is_inference() else t._version) for t in tensors)
+
+
 class ForwardWorkspace:
     """Two reusable flat buffers for the hidden activations of inference forwards.
 
@@ -317,7 +324,7 @@ class GaussianEnsemble(nn.Module):
         :meth:`clear_inference_cache` (``DynamicsModel.weights_changed`` does).
         """
         tensors = [p for layer in (*self.hidden, self.head) for p in (layer.weight, layer.bias)]
-        version = tuple((p.data_ptr(), p._version) for p in tensors) if members is None and blocks > 1 else None
+        version = storage_versions(tensors) if members is None and blocks > 1 else None
         flat = self._block_weights.get(tensors, members, blocks, version)
         return list(zip(flat[0::2], flat[1::2]))
 
