@@ -351,6 +351,42 @@ def test_the_planning_copy_follows_weights_changed_in_place_and_a_fresh_model_us
 
 
 @needs_native
+def test_frozen_weights_checks_the_copy_once_on_entry():
+    """Inside frozen_weights() (one planner evaluation) the copy is not checked again; on entry
+    and after the block it is, so a change made before the block is planned with."""
+    model = DynamicsModel(_ensemble(8, 6, 64, 2, seed=14), 6, 2, lambda o: o)
+    first = model._planning_ensemble
+    with torch.no_grad():
+        model.ensemble.head.bias.add_(0.5)
+    with model.frozen_weights():
+        entered = model._planning_ensemble
+        assert entered is not first  # rebuilt on entry: the change came before the block
+        with torch.no_grad():
+            model.ensemble.head.bias.add_(0.5)
+        assert model._planning_ensemble is entered  # the promise: no check inside
+        with model.frozen_weights():  # nested: checks on its own entry
+            assert model._planning_ensemble is not entered
+    assert not model._weights_frozen
+    model.weights_changed()
+    with model.frozen_weights():
+        assert model._planning_copy  # weights_changed drops it; entry builds it again
+
+
+@needs_native
+def test_a_planner_evaluation_keys_the_copy_once(monkeypatch):
+    from mbexplore.planning.trajectory_sampling import TrajectorySampler
+    from mbexplore.tasks.base import no_termination
+
+    model = DynamicsModel(_ensemble(8, 6, 32, 2, seed=15), 6, 2, lambda o: o)
+    calls = []
+    original = DynamicsModel._weights_key
+    monkeypatch.setattr(DynamicsModel, "_weights_key", lambda self: (calls.append(1), original(self))[1])
+    sampler = TrajectorySampler(model, lambda a, o: o[:, :1], no_termination, 4, torch.Generator().manual_seed(0))
+    sampler.evaluate(torch.zeros(6), torch.zeros(10, 7, 2))  # 7 model steps
+    assert len(calls) <= 2  # built (or checked) on entry, not at each step
+
+
+@needs_native
 def test_an_int32_dealing_takes_the_native_step_too():
     model = _model("fixed_model")
     gen = torch.Generator().manual_seed(13)

@@ -20,6 +20,7 @@ costs one member evaluation.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -101,6 +102,7 @@ class DynamicsModel(nn.Module):
         self._planning_copy: list[FoldedBiasEnsemble | NativeFp32Ensemble] = []
         self._planning_copy_key: tuple | None = None  # the weights' storage and versions the copy was made from
         self._planning_params: list[torch.Tensor] = []  # the ensemble's parameters then
+        self._weights_frozen = False  # inside frozen_weights(): the copy is not checked again
         self._planning_workspace = ForwardWorkspace()
         # On a CPU with the AVX-512 library a model step's Gaussian noise comes from a counter-based
         # generator keyed by one draw of the planner's generator (kernels.standard_normal: the same
@@ -170,11 +172,26 @@ class DynamicsModel(nn.Module):
         """What planning runs: the reduced-precision copy, the native fp32 copy, or the fp32 ensemble
         itself; the copy (re)built first when the weights are not those it was made from (their
         storage or version counter changed; ~3 us to check)."""
-        if self._planning_copy_key is None or self._weights_key() != self._planning_copy_key:
+        if self._planning_copy_key is None or (not self._weights_frozen and self._weights_key() != self._planning_copy_key):
             self._planning_params = list(self.ensemble.parameters())
             self._build_planning_copy()
             self._planning_copy_key = self._weights_key()
         return self._planning_copy[0] if self._planning_copy else self.ensemble
+
+    @contextlib.contextmanager
+    def frozen_weights(self):
+        """Promise that the weights do not change inside the block (one planner evaluation): the
+        planning copy is checked against them once, on entry, instead of at every model step
+        (the 26 parameters' storage and versions took ~30 us a step: 2 ms of a HalfCheetah
+        planning step). Nests; ``weights_changed`` still drops the copy."""
+        outer = self._weights_frozen
+        self._weights_frozen = False
+        self._planning_ensemble  # noqa: B018 - (re)built here if the weights changed since
+        self._weights_frozen = True
+        try:
+            yield self
+        finally:
+            self._weights_frozen = outer
 
     def _plan_forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The ensemble forward used in planning, in ``planning_dtype``; outputs in fp32."""

@@ -60,6 +60,10 @@ class TrajectorySampler:
     @torch.inference_mode()
     def evaluate(self, obs: torch.Tensor, action_sequences: torch.Tensor) -> torch.Tensor:
         """obs: (O,) the current observation; action_sequences: (P, H, A) -> values (P,)."""
+        with self.model.frozen_weights():  # no training between the model steps of one evaluation
+            return self._evaluate(obs, action_sequences)
+
+    def _evaluate(self, obs: torch.Tensor, action_sequences: torch.Tensor) -> torch.Tensor:
         population, horizon, _ = action_sequences.shape
         n = population * self.num_particles
         # Particle k belongs to candidate k // num_particles.
