@@ -201,7 +201,7 @@ def test_gather_reads_column_blocks_where_they_are(bf16_width):
     obs = torch.randn(rows, obs_dim, generator=gen) * 3
     action = torch.rand(rows, 6, generator=gen) * 2 - 1
     context = torch.randn(1, 2, generator=gen).expand(rows, -1)  # row stride 0
-    blocks = [obs[:, 1:2], torch.sin(obs[:, 2:3]), torch.cos(obs[:, 2:3]), obs[:, 3:], context, action]
+    blocks = [obs[:, 1:2], torch.sin(obs[:, 2:3]), torch.cos(obs[:, 2:3]), obs[:, 3:], context, obs[:, :0], action]
     width = sum(b.shape[1] for b in blocks)  # 26: two chunks, obs[:, 3:] across their border
     mean, std = torch.randn(width, generator=gen), torch.rand(width, generator=gen) + 0.2
     dealing = torch.cat([torch.randperm(rows, generator=gen), torch.arange(rows, 705)])
@@ -544,6 +544,7 @@ def _exact_sample(mean, raw, dealing, noise, obs, delta, low, high):
     (4, -10.0, 0.5, 4),   # cart-pole's rows, the closed-form standard deviation
     (18, -10.0, 0.5, 4),  # half-cheetah's: rows across 16-value vectors and 16-particle blocks
     (7, -60.0, 0.5, 32),  # high - low past 40: the clamp's own formula (its softplus series)
+    (5, -170.0, -140.0, 32),  # low below -160: the clamp's own formula too
 ])
 def test_sampling_pass_is_the_exact_sample_to_a_few_ulp(out_size, low, high, ulps):
     """The pass against the same sample in float64, for a padded dealing of a particle count that

@@ -37,7 +37,7 @@ from mbexplore.models.ensemble import (
     storage_versions,
 )
 from mbexplore.models.normalizer import Normalizer
-from mbexplore.tasks.base import ObsTransform
+from mbexplore.tasks.base import ObsFeatureBlocks, ObsTransform
 
 PROPAGATIONS = ("random_model", "fixed_model", "expectation")
 # All-member planning forwards run in row chunks whose hidden activations
@@ -185,10 +185,10 @@ class DynamicsModel(nn.Module):
         (the 26 parameters' storage and versions took ~30 us a step: 2 ms of a HalfCheetah
         planning step). Nests; ``weights_changed`` still drops the copy."""
         outer = self._weights_frozen
-        self._weights_frozen = False
-        self._planning_ensemble  # noqa: B018 - (re)built here if the weights changed since
-        self._weights_frozen = True
         try:
+            self._weights_frozen = False
+            self._planning_ensemble  # noqa: B018 - (re)built here if the weights changed since
+            self._weights_frozen = True
             yield self
         finally:
             self._weights_frozen = outer
@@ -235,8 +235,8 @@ class DynamicsModel(nn.Module):
         """:meth:`raw_input` as column blocks to lay side by side, not yet concatenated: the task's
         features (its :class:`~mbexplore.tasks.base.ObsFeatureBlocks`' blocks, or the whole
         transform's output), then the action. (N, O), (N, A) -> [(N, w_i)], sum w_i = I + A."""
-        blocks = getattr(self.obs_to_model_input, "blocks", None)
-        features = blocks(obs) if blocks is not None else [self.obs_to_model_input(obs)]
+        transform = self.obs_to_model_input
+        features = transform.blocks(obs) if isinstance(transform, ObsFeatureBlocks) else [transform(obs)]
         return [*features, action]
 
     def model_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

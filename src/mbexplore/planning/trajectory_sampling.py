@@ -89,6 +89,6 @@ class TrajectorySampler:
             reward = self.reward_fn(action, states).squeeze(-1)
             value = reward if objective is None else objective(reward, disagreement)
             # A terminated particle earns nothing after the step that ended it.
-            total.add_(torch.where(alive, value, 0.0))
+            total = total + torch.where(alive, value, 0.0)  # (a float64 reward promotes the returns, as before)
             alive.logical_and_(self.termination_fn(action, states).squeeze(-1).logical_not())
         return total.view(population, self.num_particles).mean(dim=1)

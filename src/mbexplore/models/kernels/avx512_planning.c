@@ -251,7 +251,8 @@ static inline __m512 clamped_std16(__m512 raw, __m512 hi, __m512 half_lo_exp, __
  * NULL: value i of the particles' flat order draws normal i of *noise_key (mbx_normal_fill).
  * Each thread takes 16 particles at a time: it copies their grouped rows into two buffers (and
  * prefetches the next 16's, which the dealing scatters over the outputs), then works through their
- * 16 x out_size values 16 at a time. Needs lcm(out_size, 16) <= 4096 and padded * out_size < 2^31.
+ * 16 x out_size values 16 at a time. Needs lcm(out_size, 16) <= 4096, padded < 2^31 (the int32 row
+ * table) and n * out_size < 2^31 (the noise counter).
  * Returns -1 when out of memory, -3 when the assignment is not a dealing (a value outside
  * [0, padded), or a particle given no row or two).
  */
@@ -304,8 +305,10 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
     {
         /* 16 particles' grouped rows, side by side in particle order (16 x out_size values: whole vectors) */
         float *mu_rows = (float *)aligned_alloc(64, (size_t)(16 * out_size * 2 * sizeof(float) + 63) / 64 * 64);
-        float *raw_rows = mu_rows + 16 * out_size;
-        if (!mu_rows) {
+        float *raw_rows = NULL;
+        if (mu_rows)
+            raw_rows = mu_rows + 16 * out_size;
+        else {
 #pragma omp atomic write
             failed = 1;
         }
@@ -351,8 +354,9 @@ int mbx_sample_step(const float *mean, const float *raw, int64_t out_size, const
     return failed ? -1 : 0;
 }
 
-/* fp32 to bf16, rounded to nearest even, NaN to 0x7FC0: torch's conversion (c10::BFloat16), in integer
- * operations (this library is built without AVX512-BF16). */
+/* fp32 to bf16, rounded to nearest even as torch rounds (ties, infinities, overflow, subnormals alike), in
+ * integer operations (this library is built without AVX512-BF16); NaN to 0x7FC0 as c10::BFloat16's
+ * scalar conversion (torch's vectorized one writes 0xFFFF: another NaN). */
 static inline __m256i round_to_bf16(__m512 v) {
     const __m512i bits = _mm512_castps_si512(v);
     const __m512i odd = _mm512_and_si512(_mm512_srli_epi32(bits, 16), _mm512_set1_epi32(1));
@@ -394,6 +398,12 @@ int mbx_gather_input(const int64_t *blocks, int64_t n_blocks, int64_t n, int64_t
                      int64_t padded, const float *mean, const float *std, void *out, int bf16, int64_t k, int threads) {
     const int64_t width = bf16 ? k : in_size;
     if (in_size <= 0 || in_size > MAX_GATHER_WIDTH || in_size > width || n_blocks <= 0) return -4;
+    int64_t column = 0;
+    for (int64_t i = 0; i < n_blocks; i++) {
+        if (blocks[3 * i + 2] < 0) return -4;
+        column += blocks[3 * i + 2];
+    }
+    if (column != in_size) return -4; /* (before the table is sized by these widths) */
     const int64_t chunks = (in_size + 15) / 16;
     /* each chunk's sources, chunk c's at lanes[first[c] .. first[c + 1]); at most chunks + n_blocks - 1 */
     chunk_lanes *lanes = (chunk_lanes *)malloc((size_t)(chunks + n_blocks) * sizeof(chunk_lanes));
@@ -402,7 +412,7 @@ int mbx_gather_input(const int64_t *blocks, int64_t n_blocks, int64_t n, int64_t
         free(lanes), free(first);
         return -1;
     }
-    int64_t used = 0, column = 0;
+    int64_t used = 0;
     for (int64_t c = 0; c < chunks; c++) {
         first[c] = used;
         for (int64_t i = 0, at = 0; i < n_blocks; at += blocks[3 * i + 2], i++) {
@@ -415,11 +425,6 @@ int mbx_gather_input(const int64_t *blocks, int64_t n_blocks, int64_t n, int64_t
         }
     }
     first[chunks] = used;
-    for (int64_t i = 0; i < n_blocks; i++) column += blocks[3 * i + 2];
-    if (column != in_size) {
-        free(lanes), free(first);
-        return -4;
-    }
     int bad = 0;
 #pragma omp parallel for num_threads(padded * width >= 16384 ? threads : 1) schedule(static)
     for (int64_t j = 0; j < padded; j++) {
