@@ -171,7 +171,8 @@ class DynamicsModel(nn.Module):
     def _planning_ensemble(self) -> GaussianEnsemble | FoldedBiasEnsemble | NativeFp32Ensemble:
         """What planning runs: the reduced-precision copy, the native fp32 copy, or the fp32 ensemble
         itself; the copy (re)built first when the weights are not those it was made from (their
-        storage or version counter changed; ~3 us to check)."""
+        storage or version counter changed: ~30 us for the thesis's 26 parameters, so a planner
+        evaluation checks once, in :meth:`frozen_weights`)."""
         if self._planning_copy_key is None or (not self._weights_frozen and self._weights_key() != self._planning_copy_key):
             self._planning_params = list(self.ensemble.parameters())
             self._build_planning_copy()

@@ -559,11 +559,11 @@ def sample_next_obs(mean: torch.Tensor, raw_logvar: torch.Tensor, assignment: to
     if low.numel() != out_size or high.numel() != out_size:
         raise ValueError(f"low and high must have O = {out_size} values")
     if padded * out_size >= 2**31:
-        raise ValueError("sample_next_obs indexes with 32 bits: P x O must be < 2^31")
+        raise ValueError("sample_next_obs counts rows and noise values with 32 bits: P x O must be < 2^31")
     mean, raw_logvar, noise, obs, assignment = (t.contiguous() for t in (mean, raw_logvar, noise, obs, assignment))
     noise_pointer = None if key is not None else noise.data_ptr()
     key_pointer = None if key is None else key.data_ptr()
-    mask = delta_mask.to(torch.uint8).contiguous()
+    mask = delta_mask.to(torch.bool).contiguous()  # one byte, 0 or 1, each: read as uint8 (no copy for a bool mask)
     low = low.detach().reshape(-1).float().contiguous()
     high = high.detach().reshape(-1).float().contiguous()
     out = torch.empty(rows, out_size, dtype=torch.float32)

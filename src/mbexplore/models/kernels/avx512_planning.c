@@ -53,6 +53,17 @@ static inline __m512 exp16(__m512 y) {
         _mm512_min_ps(_mm512_set1_ps(88.72283935546875f), _mm512_max_ps(_mm512_set1_ps(-103.97208404541016f), y)));
 }
 
+/* atanh(t) / t = sum_k t^2k / (2k + 1) to t^10, given t2 = t^2 (softplus16 and log16 take 2 atanh of
+ * small arguments: |t| <= 1/3, error < 1e-7 relative). */
+static inline __m512 atanh_over_t16(__m512 t2) {
+    __m512 q = _mm512_set1_ps(1.0f / 11.0f);
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 9.0f));
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 7.0f));
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 5.0f));
+    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 3.0f));
+    return _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f));
+}
+
 /* softplus(y) = max(y, 0) + log1p(exp(-|y|)); log1p(e) = 2 atanh(s) with s = e / (2 + e) in
  * [0, 1/3], by its series to s^11 (error < 1e-7). */
 static inline __m512 softplus16(__m512 y) {
@@ -61,13 +72,7 @@ static inline __m512 softplus16(__m512 y) {
     __m512 r = _mm512_rcp14_ps(d);
     r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
     __m512 s = _mm512_mul_ps(e, r), s2 = _mm512_mul_ps(s, s);
-    __m512 q = _mm512_set1_ps(1.0f / 11.0f);
-    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 9.0f));
-    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 7.0f));
-    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 5.0f));
-    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f / 3.0f));
-    q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(1.0f));
-    return _mm512_fmadd_ps(_mm512_add_ps(s, s), q, _mm512_max_ps(y, _mm512_setzero_ps()));
+    return _mm512_fmadd_ps(_mm512_add_ps(s, s), atanh_over_t16(s2), _mm512_max_ps(y, _mm512_setzero_ps()));
 }
 
 /* PETS A.1's soft clamp of a log-variance between lo and hi (soft_clamp_logvar in ensemble.py). */
@@ -168,13 +173,7 @@ static inline __m512 log16(__m512 u) {
     e = _mm512_mask_add_ps(e, _mm512_cmp_ps_mask(m, _mm512_set1_ps(1.0f), _CMP_LT_OQ), e, _mm512_set1_ps(1.0f));
     const __m512 t = _mm512_div_ps(_mm512_sub_ps(m, _mm512_set1_ps(1.0f)), _mm512_add_ps(m, _mm512_set1_ps(1.0f)));
     const __m512 t2 = _mm512_mul_ps(t, t);
-    __m512 q = _mm512_set1_ps(1.0f / 11.0f);
-    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 9.0f));
-    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 7.0f));
-    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 5.0f));
-    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f / 3.0f));
-    q = _mm512_fmadd_ps(q, t2, _mm512_set1_ps(1.0f));
-    return _mm512_fmadd_ps(e, _mm512_set1_ps(0.693147180559945309f), _mm512_mul_ps(_mm512_add_ps(t, t), q));
+    return _mm512_fmadd_ps(e, _mm512_set1_ps(0.693147180559945309f), _mm512_mul_ps(_mm512_add_ps(t, t), atanh_over_t16(t2)));
 }
 
 /* cos(2 pi u) for u in [0, 1): with y = |u - 1/2| in [0, 1/2], cos(2 pi u) = -cos(2 pi y), and
